@@ -1,0 +1,1 @@
+"""RoPotter web glue and command line: thin layers over ropotter_core."""

@@ -1,0 +1,33 @@
+"""`ropotter bench NAME`: run a benchmark module from `benchmarks/` and print its result."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+
+import benchmarks
+
+
+def available() -> list[str]:
+    return sorted(m.name for m in pkgutil.iter_modules(benchmarks.__path__) if not m.name.startswith("_"))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("name", help=f"benchmark to run: {', '.join(available()) or '(none yet)'}")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="options for the benchmark itself")
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.cli import print_result
+
+    if args.name not in available():
+        raise ValueError(f"unknown benchmark {args.name!r}; available: {', '.join(available())}")
+    mod = importlib.import_module(f"benchmarks.{args.name}")
+    sub = argparse.ArgumentParser(prog=f"ropotter bench {args.name}")
+    if hasattr(mod, "add_arguments"):
+        mod.add_arguments(sub)
+    bargs = sub.parse_args(args.rest)
+    print_result(mod.run(bargs), args.json)
+    return 0

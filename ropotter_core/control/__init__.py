@@ -1,0 +1,1 @@
+"""ropotter_core.control"""
