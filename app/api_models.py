@@ -1,0 +1,164 @@
+"""Pydantic models of the console API: request bodies are validated here, so a malformed body is a 422
+with reasons before anything touches the cell. Responses mirror the service's frozen snapshots (SI
+units inside; the few `_mm` / `_cm3` fields are for display and say so in their names)."""
+
+from __future__ import annotations
+
+import re
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+# A session or checkpoint name is a plain file name: no separators, no "..", nothing hidden.
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}$")
+
+
+def check_name(value: str, what: str = "session name") -> str:
+    """Refuse names that could address anything outside their folder (paths, '..', hidden files)."""
+    if not isinstance(value, str) or not NAME_RE.match(value) or ".." in value:
+        raise ValueError(
+            f"{what} {value!r} is not a plain name: use letters, digits, '_', '-', '.', no path separators or '..'"
+        )
+    return value
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ComponentStatus(BaseModel):
+    name: str
+    available: bool
+    detail: str = ""
+
+
+class Health(BaseModel):
+    ok: bool
+    version: str
+    components: list[ComponentStatus]
+    viser_port: int | None = None
+    token_required: bool = False
+
+
+class ControlStatus(BaseModel):
+    operator: str | None = None
+    pending: str | None = None
+    watchers: int = 0
+
+
+class RecordingStatus(BaseModel):
+    available: bool
+    active: bool = False
+    name: str | None = None
+    ticks: int = 0
+    detail: str = ""
+
+
+class RolloutStatus(BaseModel):
+    available: bool
+    active: bool = False
+    checkpoint: str | None = None
+    chunks: int = 0
+    last_inference_ms: float | None = None
+    detail: str = ""
+
+
+class ClayStatus(BaseModel):
+    outer_diameter_mm: float
+    height_mm: float
+    wall_thickness_mm: float
+    volume_cm3: float
+    collapsed: bool
+
+
+class LoopStatus(BaseModel):
+    running: bool
+    rate_hz: float = 0.0
+    jitter_p99_ms: float = 0.0
+    overruns: int = 0
+    ticks: int = 0
+
+
+class StateResponse(BaseModel):
+    t: float
+    seq: int
+    estop: bool
+    estop_reason: str = ""
+    task: str
+    mass_kg: float
+    wheel_rate_hz: float | None = None
+    wheel_angle: float | None = None
+    finger_position: list[float] | None = None
+    finger_quat_wxyz: list[float] | None = None
+    joint_q: list[float] | None = None
+    safety_reasons: list[str] = []
+    clay: ClayStatus | None = None
+    loop: LoopStatus
+    recording: RecordingStatus
+    rollout: RolloutStatus
+    control: ControlStatus
+    observations: int = 0
+    errors: list[str] = []
+
+
+class Message(BaseModel):
+    ok: bool = True
+    detail: str = ""
+
+
+class ClientBody(_Strict):
+    client_id: str = Field(min_length=1, max_length=64)
+
+
+class GrantBody(_Strict):
+    client_id: str = Field(min_length=1, max_length=64, description="the operator granting control")
+    to: str = Field(min_length=1, max_length=64, description="the client that asked for it")
+
+
+class TakeBody(_Strict):
+    client_id: str = Field(min_length=1, max_length=64)
+
+
+class RecordStartBody(_Strict):
+    name: str | None = Field(default=None, description="session name (plain name, no path); default: timestamp")
+
+    @field_validator("name")
+    @classmethod
+    def _plain(cls, v: str | None) -> str | None:
+        return None if v is None else check_name(v)
+
+
+class LabelBody(_Strict):
+    label: Literal["success", "failure"]
+    episode: int | None = Field(default=None, ge=0, description="episode index; default: the last one")
+
+
+class RolloutStartBody(_Strict):
+    checkpoint: str = Field(min_length=1)
+
+    @field_validator("checkpoint")
+    @classmethod
+    def _plain(cls, v: str) -> str:
+        return check_name(v, "checkpoint")
+
+
+class ResetBody(_Strict):
+    mass_kg: float = Field(default=0.30, gt=0.05, le=1.0, description="clay mass, kg (paper: 0.25-0.35)")
+    task: Literal["wide", "tall"] = "wide"
+
+
+class EstopBody(_Strict):
+    reason: str = Field(default="operator", max_length=200)
+
+
+class SessionInfo(BaseModel):
+    name: str
+    episodes: int | None = None
+    size_bytes: int
+    modified: float
+    labels: list[str] = []
+
+
+class CheckpointInfo(BaseModel):
+    name: str
+    modified: float

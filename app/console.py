@@ -1,0 +1,382 @@
+"""The viser 3D console bound to the cell service: scene (cloud, cross-section, mesh, arm, wheel, action
+chunk, goal ghost) and GUI (state panel, episode list, recording / clay / rollout buttons, e-stop).
+
+viser runs its own websocket server thread. Scene updates come from one updater thread that reads the
+service's snapshots at a fixed rate and redraws a node only when its data changed (the cloud and mesh
+at the observation rate, the arm and wheel at `robot_hz`), so the number of watchers does not reach the
+control loop. GUI callbacks run in viser's thread pool and only call service methods (which lock).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.service import CellService, NotAvailable, NotOperator
+
+CLAY_RGB = (196, 140, 98)
+GOAL_RGB = (80, 200, 120)
+
+
+def height_colors(points: np.ndarray, z_max: float = 0.09) -> np.ndarray:
+    """Colour points by height (viridis), so the clay's shape reads at a glance without lighting."""
+    from matplotlib import colormaps
+
+    z = np.clip(points[:, 2] / z_max, 0.0, 1.0)
+    return (colormaps["viridis"](z)[:, :3] * 255).astype(np.uint8)
+
+
+def revolve(profile: np.ndarray, n_around: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    """A surface of revolution about z from an (r, z) polyline: vertices (M*n, 3), triangles."""
+    phi = np.linspace(0.0, 2 * np.pi, n_around, endpoint=False)
+    r, z = profile[:, 0], profile[:, 1]
+    v = np.stack([r[:, None] * np.cos(phi), r[:, None] * np.sin(phi), np.repeat(z[:, None], n_around, 1)], -1)
+    v = v.reshape(-1, 3)
+    i = np.arange(len(profile) - 1)[:, None] * n_around
+    j = np.arange(n_around)[None, :]
+    a, b = i + j, i + (j + 1) % n_around
+    c, d = a + n_around, b + n_around
+    faces = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    return v.astype(np.float32), faces.astype(np.int32)
+
+
+def fr3_urdf_path() -> Path:
+    import franky_sim
+
+    return Path(franky_sim.__file__).resolve().parent / "assets" / "fr3.urdf"
+
+
+class ViserConsole:
+    """The viser server and its scene. `start()` / `stop()`; `gui` holds the handles (tests use them)."""
+
+    def __init__(
+        self,
+        service: CellService,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        *,
+        controls: bool = True,
+        scene_hz: float = 20.0,
+        load_robot: bool = True,
+    ) -> None:
+        if not (0 < scene_hz <= 60):
+            raise ValueError(f"scene_hz must be in (0, 60], got {scene_hz}")
+        self.service = service
+        self.host, self.port = host, port
+        self.controls = controls  # off when bound beyond localhost: viser has no token, the page has
+        self.scene_hz = scene_hz
+        self.load_robot = load_robot
+        self.server: Any = None
+        self.gui: dict[str, Any] = {}
+        self.nodes: dict[str, Any] = {}
+        self.urdf: Any = None
+        self.messages_sent = 0  # scene updates pushed (benchmark: viser message rate)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._seen: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ life cycle
+    def start(self) -> None:
+        import viser
+
+        self.server = viser.ViserServer(host=self.host, port=self.port, label="RoPotter", verbose=False)
+        self.server.scene.set_up_direction("+z")
+        self._build_scene()
+        self._build_gui()
+        self.server.on_client_connect(self._client_connected)
+        self.server.on_client_disconnect(lambda _c: self._count_clients())
+        self._thread = threading.Thread(target=self._update_loop, name="ropotter-viser-updates", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+    def _client_connected(self, client: Any) -> None:
+        client.camera.position = (0.45, -0.45, 0.40)
+        client.camera.look_at = (0.0, 0.0, 0.04)
+        self._count_clients()
+
+    def _count_clients(self) -> None:
+        if self.server is not None:
+            self.service.viser_clients = len(self.server.get_clients())
+
+    # ------------------------------------------------------------------ scene
+    def _build_scene(self) -> None:
+        sc = self.server.scene
+        sc.add_grid("/ground", width=1.0, height=1.0, cell_size=0.05, position=(0.0, 0.0, -0.001))
+        self.nodes["world"] = sc.add_frame("/W", show_axes=True, axes_length=0.03, axes_radius=0.001)
+        wheel = self.service.wheel_geometry()
+        if wheel is not None:
+            radius, markers = wheel
+            self.nodes["wheel"] = sc.add_frame("/wheel", show_axes=False)
+            sc.add_cylinder(
+                "/wheel/disc", radius=radius, height=0.01, color=(120, 120, 128), position=(0.0, 0.0, -0.005), radial_segments=64
+            )
+            for name, (pos, rgb) in markers.items():
+                sc.add_icosphere(f"/wheel/marker_{name}", radius=0.008, color=rgb, position=tuple(pos))
+        ghost_v, ghost_f = revolve(self.service.goal_profile())
+        self.nodes["goal"] = sc.add_mesh_simple(
+            "/goal", ghost_v, ghost_f, color=GOAL_RGB, opacity=0.18, side="double", cast_shadow=False
+        )
+        self.nodes["cloud"] = sc.add_point_cloud(
+            "/clay/cloud", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8), point_size=0.0025,
+            precision="float32", visible=False,
+        )
+        self.nodes["raw"] = sc.add_point_cloud(
+            "/clay/raw", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8), point_size=0.0015,
+            precision="float32", visible=False,
+        )
+        self.nodes["cs"] = sc.add_point_cloud(
+            "/clay/cross_section", np.zeros((1, 3), np.float32), (255, 60, 60), point_size=0.003,
+            precision="float32", visible=False,
+        )
+        self.nodes["chunk_axes"] = sc.add_batched_axes(
+            "/chunk/axes", np.tile([1.0, 0, 0, 0], (1, 1)), np.zeros((1, 3)), axes_length=0.02, axes_radius=0.001,
+            visible=False,
+        )
+        self.nodes["chunk_spline"] = None
+        self.nodes["mesh"] = None
+        finger = self.service.finger_geometry()
+        if finger is not None:
+            import trimesh
+
+            cap = trimesh.creation.capsule(height=finger.length, radius=finger.radius, count=[16, 16])
+            cap.apply_translation([0.0, 0.0, finger.length / 2 - cap.bounds[:, 2].mean() + 0.0])
+            self.nodes["finger"] = sc.add_frame("/finger", show_axes=False, visible=False)
+            sc.add_mesh_simple("/finger/capsule", np.asarray(cap.vertices, np.float32), np.asarray(cap.faces, np.int32),
+                               color=(230, 230, 235))
+        base = self.service.robot_base() if self.load_robot else None
+        if base is not None:
+            self._add_robot(base)
+
+    def _add_robot(self, T_W_B: np.ndarray) -> None:
+        try:
+            import yourdfpy
+            from viser.extras import ViserUrdf
+
+            from ropotter_core.types import Pose
+        except ImportError as e:
+            self.service.note_error(f"viser arm view unavailable: {e}")
+            return
+        p = fr3_urdf_path()
+        base = Pose.from_matrix(T_W_B)
+        self.nodes["robot"] = self.server.scene.add_frame(
+            "/robot", show_axes=False, position=base.position, wxyz=base.quat_wxyz
+        )
+        urdf = yourdfpy.URDF.load(str(p), mesh_dir=str(p.parent))
+        self.urdf = ViserUrdf(self.server, urdf, root_node_name="/robot")
+
+    # ------------------------------------------------------------------ gui
+    def _build_gui(self) -> None:
+        g = self.server.gui
+        self.gui["estop"] = g.add_button("E-STOP", color="red", icon=None, hint="stop the arm now; latches until reset")
+        self.gui["estop_reset"] = g.add_button("Reset e-stop", color="gray")
+        self.gui["status"] = g.add_markdown("**connecting…**")
+        with g.add_folder("State"):
+            self.gui["state"] = g.add_markdown("")
+        with g.add_folder("View"):
+            self.gui["show_cloud"] = g.add_checkbox("merged cloud", True)
+            self.gui["show_raw"] = g.add_checkbox("raw frames", False)
+            self.gui["show_cs"] = g.add_checkbox("cross-section", True)
+            self.gui["show_mesh"] = g.add_checkbox("mesh", True)
+            self.gui["show_goal"] = g.add_checkbox("goal ghost", True)
+        with g.add_folder("Recording"):
+            self.gui["rec_start"] = g.add_button("Start recording", color="green")
+            self.gui["rec_stop"] = g.add_button("Stop recording")
+            self.gui["rec_discard"] = g.add_button("Discard recording")
+            self.gui["label_success"] = g.add_button("Mark success", color="teal")
+            self.gui["label_failure"] = g.add_button("Mark failure", color="orange")
+            self.gui["episodes"] = g.add_markdown("")
+        with g.add_folder("Clay"):
+            self.gui["mass_g"] = g.add_number("mass (g)", 300.0, min=60.0, max=1000.0, step=10.0)
+            self.gui["task"] = g.add_dropdown("task", ("wide", "tall"), initial_value=self.service.task)
+            self.gui["reset_clay"] = g.add_button("Reset clay")
+        with g.add_folder("Rollout"):
+            names = tuple(c["name"] for c in self.service.checkpoints()) or ("(no checkpoints)",)
+            self.gui["checkpoint"] = g.add_dropdown("checkpoint", names, initial_value=names[0])
+            self.gui["ckpt_refresh"] = g.add_button("Refresh checkpoints")
+            self.gui["roll_start"] = g.add_button("Start rollout", color="blue")
+            self.gui["roll_stop"] = g.add_button("Stop rollout")
+
+        s = self.service
+        self._on("estop", lambda ev: s.trigger_estop("viser e-stop"), always=True)
+        self._on("estop_reset", lambda ev: s.reset_estop(None))
+        self._on("rec_start", lambda ev: s.start_recording(None))
+        self._on("rec_stop", lambda ev: s.stop_recording())
+        self._on("rec_discard", lambda ev: s.discard_recording())
+        self._on("label_success", lambda ev: s.label("success"))
+        self._on("label_failure", lambda ev: s.label("failure"))
+        self._on("reset_clay", lambda ev: s.reset_clay(float(self.gui["mass_g"].value) / 1e3, str(self.gui["task"].value)))
+        self._on("roll_start", lambda ev: s.start_rollout(str(self.gui["checkpoint"].value)))
+        self._on("roll_stop", lambda ev: s.stop_rollout())
+        self._on("ckpt_refresh", lambda ev: self._refresh_checkpoints())
+        if not self.controls:
+            for k in ("estop_reset", "rec_start", "rec_stop", "rec_discard", "label_success", "label_failure",
+                      "reset_clay", "roll_start", "roll_stop"):
+                self.gui[k].disabled = True
+
+    def _on(self, key: str, fn: Any, always: bool = False) -> None:
+        """Bind a button; errors go to the clicking client as a notification (and the status line)."""
+
+        def handler(event: Any) -> None:
+            if not (self.controls or always):
+                return
+            try:
+                fn(event)
+            except (NotAvailable, NotOperator, ValueError, FileNotFoundError) as e:
+                msg = str(e).strip("'\"")
+                self.gui["status"].content = f"**{self.gui[key].label}:** {msg}"
+                if event.client is not None:
+                    event.client.add_notification(self.gui[key].label, msg, color="red", auto_close_seconds=8.0)
+
+        self.gui[key].on_click(handler)
+
+    def _refresh_checkpoints(self) -> None:
+        names = tuple(c["name"] for c in self.service.checkpoints()) or ("(no checkpoints)",)
+        self.gui["checkpoint"].options = names
+
+    # ------------------------------------------------------------------ updates
+    def _update_loop(self) -> None:
+        period = 1.0 / self.scene_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.update_once()
+            except Exception as e:  # the view must never take the console down
+                self.service.note_error(f"viser update: {type(e).__name__}: {e}")
+            next_t += period
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+            next_t = max(next_t, time.monotonic() - period)
+
+    def _changed(self, key: str, version: int) -> bool:
+        if self._seen.get(key) == version:
+            return False
+        self._seen[key] = version
+        return True
+
+    def update_once(self) -> None:
+        """Redraw what changed since the last call (called by the updater thread; tests may call it)."""
+        s = self.service
+        snap, scene, st = s.snapshot(), s.scene(), s.state_dict()
+        n = self.nodes
+        sent = 0
+        if snap.finger_position is not None and "finger" in n and self._changed("snap", snap.seq):
+            n["finger"].position = snap.finger_position
+            n["finger"].wxyz = snap.finger_quat_wxyz
+            n["finger"].visible = True
+            sent += 1
+            if self.urdf is not None and snap.joint_q is not None:
+                self.urdf.update_cfg(np.concatenate([snap.joint_q, [0.0]]))
+                sent += 1
+            if snap.wheel_angle is not None and "wheel" in n:
+                a = 0.5 * snap.wheel_angle
+                n["wheel"].wxyz = (np.cos(a), 0.0, 0.0, np.sin(a))
+                sent += 1
+        if scene.points is not None and self._changed("obs", scene.obs_version):
+            n["cloud"].points = scene.points.astype(np.float32)
+            n["cloud"].colors = height_colors(scene.points)
+            sent += 2
+            if scene.cross_section is not None and len(scene.cross_section):
+                cs = scene.cross_section
+                n["cs"].points = np.column_stack([cs[:, 0], np.zeros(len(cs)), cs[:, 1]]).astype(np.float32)
+                sent += 1
+        if scene.raw_points is not None and self.gui["show_raw"].value and self._changed("raw", scene.frames_version):
+            n["raw"].points = scene.raw_points.astype(np.float32)
+            n["raw"].colors = scene.raw_colors
+            sent += 2
+        if scene.mesh_vertices is not None and self._changed("mesh", scene.mesh_version):
+            v = scene.mesh_vertices
+            v3 = v if v.shape[1] == 3 else np.column_stack([v[:, 0], np.zeros(len(v)), v[:, 1]])
+            if n["mesh"] is not None:
+                n["mesh"].remove()
+            n["mesh"] = self.server.scene.add_mesh_simple(
+                "/clay/mesh", v3.astype(np.float32), scene.mesh_faces.astype(np.int32), color=CLAY_RGB, side="double",
+                opacity=0.85,
+            )
+            sent += 1
+        if scene.chunk_positions is not None and self._changed("chunk", scene.chunk_version):
+            n["chunk_axes"].batched_positions = scene.chunk_positions.astype(np.float32)
+            n["chunk_axes"].batched_wxyzs = scene.chunk_quats.astype(np.float32)
+            if n["chunk_spline"] is not None:
+                n["chunk_spline"].remove()
+            n["chunk_spline"] = self.server.scene.add_spline_catmull_rom(
+                "/chunk/spline", scene.chunk_positions, thickness=0.002, color=(40, 120, 255)
+            )
+            sent += 2
+        self._apply_visibility(scene)
+        self._update_panels(st)
+        self.messages_sent += sent
+
+    def _apply_visibility(self, scene: Any) -> None:
+        n, g = self.nodes, self.gui
+        want = {
+            "cloud": g["show_cloud"].value and scene.points is not None,
+            "raw": g["show_raw"].value and scene.raw_points is not None,
+            "cs": g["show_cs"].value and scene.cross_section is not None,
+            "goal": g["show_goal"].value,
+            "chunk_axes": scene.chunk_positions is not None and self.service.state_dict()["rollout"]["active"],
+        }
+        for k, v in want.items():
+            if n[k].visible != bool(v):
+                n[k].visible = bool(v)
+        if n["mesh"] is not None and n["mesh"].visible != bool(g["show_mesh"].value):
+            n["mesh"].visible = bool(g["show_mesh"].value)
+
+    def _update_panels(self, st: dict) -> None:
+        text = state_markdown(st, self.service)
+        if self.gui["state"].content != text:
+            self.gui["state"].content = text
+        status = "**E-STOP LATCHED**: " + st["estop_reason"] if st["estop"] else (
+            "**recording** " + str(st["recording"]["name"]) if st["recording"]["active"] else "ready"
+        )
+        if st["rollout"]["active"]:
+            status += f" · rollout {st['rollout']['checkpoint']}"
+        if not self.gui["status"].content.startswith("**") or st["estop"]:
+            if self.gui["status"].content != status:
+                self.gui["status"].content = status
+        eps = episodes_markdown(self.service.sessions())
+        if self.gui["episodes"].content != eps:
+            self.gui["episodes"].content = eps
+
+
+def _fmt(v: float | None, unit: str, scale: float = 1.0, digits: int = 1) -> str:
+    return "–" if v is None else f"{v * scale:.{digits}f} {unit}"
+
+
+def state_markdown(st: dict, service: CellService) -> str:
+    c = st["clay"]
+    lp = st["loop"]
+    rows = [
+        ("outer diameter", _fmt(c and c["outer_diameter_mm"], "mm")),
+        ("height", _fmt(c and c["height_mm"], "mm")),
+        ("wall thickness", _fmt(c and c["wall_thickness_mm"], "mm")),
+        ("volume", _fmt(c and c["volume_cm3"], "cm³")),
+        ("wheel rate", _fmt(st["wheel_rate_hz"], "rev/s", digits=2)),
+        ("loop rate", f"{lp['rate_hz']:.1f} Hz" if lp["running"] else "stopped"),
+        ("overruns", str(lp["overruns"])),
+        ("task / clay", f"{st['task']} / {st['mass_kg'] * 1e3:.0f} g"),
+    ]
+    lines = ["| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
+    missing = [c.name for c in service.component_list() if not c.available]
+    if missing:
+        lines.append("")
+        lines.append("unavailable: " + ", ".join(missing))
+    return "\n".join(lines)
+
+
+def episodes_markdown(sessions: list[dict]) -> str:
+    if not sessions:
+        return "_no sessions yet_"
+    lines = ["| session | episodes |", "|---|---|"]
+    for s in sessions[-10:]:
+        lines.append(f"| {s['name']} | {s['episodes'] if s['episodes'] is not None else '?'} |")
+    return "\n".join(lines)

@@ -1,0 +1,632 @@
+"""The cell service: the one object the API and the viser scene read and command.
+
+It owns the control-loop thread and composes the library's pieces (cell, robot backend, safety,
+browser teleop, perception, estimator, recorder, policy). Every piece is probed at start; a piece
+that is not in this build is reported as unavailable with the reason, never replaced by a stand-in.
+
+Threading: the control loop runs in its own thread at 25 Hz and calls back into the service once per
+tick; FastAPI handlers, websocket tasks and viser callbacks (a thread pool) only take the service lock
+for short copies. Heavy work that is not tick-critical (perception merge, mesh update, policy
+inference) runs in a worker thread fed by a bounded queue so watchers and models cannot stall the loop.
+"""
+
+from __future__ import annotations
+
+import importlib
+import io
+import queue
+import secrets
+import threading
+import zipfile
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.api_models import check_name
+
+# The goal bowls of the paper (outer diameter, height), metres.
+TASKS: dict[str, tuple[float, float]] = {"wide": (0.100, 0.060), "tall": (0.070, 0.070)}
+
+
+class NotAvailable(RuntimeError):
+    """A console feature whose library piece is not in this build (or failed to start)."""
+
+
+class NotOperator(PermissionError):
+    """A command from a client that is watching while another client holds control."""
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """How the console's cell is built. Paths are where sessions and checkpoints live."""
+
+    robot: str = "sim"  # sim | franky
+    robot_host: str | None = None
+    cameras: str = "sim"  # sim | realsense
+    camera_serials: tuple[str, ...] = ()
+    calibration: str | None = None
+    sessions_dir: Path = Path("sessions")
+    checkpoints_dir: Path = Path("checkpoints")
+    control_hz: float = 25.0
+    task: str = "wide"
+    mass_kg: float = 0.30
+    start_loop: bool = True
+
+    def __post_init__(self) -> None:
+        if self.robot not in ("sim", "franky"):
+            raise ValueError(f"robot must be 'sim' or 'franky', got {self.robot!r}")
+        if self.robot == "franky" and not self.robot_host:
+            raise ValueError("robot 'franky' needs robot_host (the FR3's or franky-sim's address)")
+        if self.cameras not in ("sim", "realsense"):
+            raise ValueError(f"cameras must be 'sim' or 'realsense', got {self.cameras!r}")
+        if self.task not in TASKS:
+            raise ValueError(f"task must be one of {sorted(TASKS)}, got {self.task!r}")
+        if not (0.05 < self.mass_kg <= 1.0):
+            raise ValueError(f"mass_kg must be in (0.05, 1.0], got {self.mass_kg}")
+        if not (1.0 <= self.control_hz <= 1000.0):
+            raise ValueError(f"control_hz must be in [1, 1000], got {self.control_hz}")
+
+
+@dataclass(frozen=True)
+class Component:
+    name: str
+    available: bool
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class ClayMeasures:
+    outer_diameter: float
+    height: float
+    wall_thickness: float
+    volume: float
+    collapsed: bool
+
+
+@dataclass(frozen=True)
+class LoopInfo:
+    running: bool = False
+    rate_hz: float = 0.0
+    jitter_p99_ms: float = 0.0
+    overruns: int = 0
+    ticks: int = 0
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What one tick left for readers: small, copied under the lock, safe to hand to any thread."""
+
+    t: float = 0.0
+    seq: int = 0
+    wheel_angle: float | None = None
+    wheel_rate_hz: float | None = None
+    finger_position: np.ndarray | None = None
+    finger_quat_wxyz: np.ndarray | None = None
+    joint_q: np.ndarray | None = None
+    target_source: str | None = None
+    safety_reasons: tuple[str, ...] = ()
+    clay: ClayMeasures | None = None
+    loop: LoopInfo = field(default_factory=LoopInfo)
+
+
+@dataclass(frozen=True)
+class SceneData:
+    """Heavy things for the 3D view, each with a version so viewers redraw only what changed."""
+
+    obs_version: int = 0
+    points: np.ndarray | None = None
+    cross_section: np.ndarray | None = None
+    mesh_version: int = 0
+    mesh_vertices: np.ndarray | None = None
+    mesh_faces: np.ndarray | None = None
+    frames_version: int = 0
+    raw_points: np.ndarray | None = None
+    raw_colors: np.ndarray | None = None
+    chunk_version: int = 0
+    chunk_positions: np.ndarray | None = None
+    chunk_quats: np.ndarray | None = None
+
+
+class ControlArbiter:
+    """One operator at a time; everybody else watches. Handing over is explicit:
+    request (granted at once if nobody holds control) then grant by the operator, or release then take.
+    `take` also succeeds when the operator has no live teleop connection, so a crashed browser does
+    not lock the cell forever (its arm already holds: the dead-man)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.operator: str | None = None
+        self.pending: str | None = None
+        self._connected: dict[str, int] = {}
+
+    def request(self, client: str) -> str:
+        with self._lock:
+            if self.operator in (None, client):
+                self.operator = client
+                if self.pending == client:
+                    self.pending = None
+                return "granted"
+            self.pending = client
+            return "pending"
+
+    def grant(self, operator: str, to: str) -> None:
+        with self._lock:
+            if self.operator != operator:
+                raise NotOperator(f"client {operator!r} does not hold control (operator: {self.operator!r})")
+            if self.pending != to:
+                raise ValueError(f"client {to!r} has not requested control (pending: {self.pending!r})")
+            self.operator, self.pending = to, None
+
+    def release(self, client: str) -> None:
+        with self._lock:
+            if self.operator != client:
+                raise NotOperator(f"client {client!r} does not hold control (operator: {self.operator!r})")
+            self.operator = None
+
+    def take(self, client: str) -> None:
+        with self._lock:
+            if self.operator not in (None, client) and self._connected.get(self.operator, 0) > 0:
+                raise NotOperator(
+                    f"client {self.operator!r} holds control and is connected: ask it to release or grant"
+                )
+            self.operator = client
+            if self.pending == client:
+                self.pending = None
+
+    def check(self, client: str | None) -> None:
+        """Raise unless `client` may command the cell (the operator, or anyone when nobody holds it)."""
+        with self._lock:
+            if self.operator is not None and client != self.operator:
+                raise NotOperator(f"client {client!r} is watching; {self.operator!r} holds control")
+
+    def is_operator(self, client: str) -> bool:
+        with self._lock:
+            return self.operator == client
+
+    def connected(self, client: str, delta: int) -> None:
+        with self._lock:
+            n = self._connected.get(client, 0) + delta
+            if n <= 0:
+                self._connected.pop(client, None)
+            else:
+                self._connected[client] = n
+
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            return {"operator": self.operator, "pending": self.pending}
+
+
+def _probe(module: str, names: tuple[str, ...]) -> tuple[dict[str, Any], str]:
+    """Import `names` from `module`; return (found objects, '' or why it is unavailable)."""
+    try:
+        mod = importlib.import_module(module)
+    except Exception as e:  # a piece still being written may fail to import for any reason
+        return {}, f"{module} cannot be imported: {type(e).__name__}: {e}"
+    found = {n: getattr(mod, n) for n in names if hasattr(mod, n)}
+    missing = [n for n in names if n not in found]
+    return found, (f"{module} has no {', '.join(missing)} yet" if missing else "")
+
+
+class CellService:
+    """See the module docstring. Construct, `start()`, read `snapshot()` / `scene()`, `stop()`."""
+
+    def __init__(self, config: ServiceConfig | None = None) -> None:
+        self.config = config or ServiceConfig()
+        self._lock = threading.RLock()
+        self.arbiter = ControlArbiter()
+        self.components: dict[str, Component] = {}
+        self._pieces: dict[str, dict[str, Any]] = {}
+        self._snapshot = Snapshot()
+        self._scene = SceneData()
+        self._estop = False
+        self._estop_reason = ""
+        self._task = self.config.task
+        self._mass = self.config.mass_kg
+        self._errors: list[str] = []
+        self._observations = 0
+        self._seq = 0
+        self._listeners: list[Callable[[], None]] = []
+        self._stop_evt = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._worker: threading.Thread | None = None
+        self._work: queue.Queue = queue.Queue(maxsize=64)
+        self._recording: dict[str, Any] = {"active": False, "name": None, "ticks": 0}
+        self._rollout: dict[str, Any] = {"active": False, "checkpoint": None, "chunks": 0, "ms": None}
+        self.watchers = 0  # telemetry websockets
+        self.viser_clients = 0
+        self._cell: Any = None
+        self._T_W_B: np.ndarray | None = None
+        self._probe_all()
+
+    # ----------------------------------------------------------------- composition
+    _PIECES: dict[str, tuple[str, tuple[str, ...]]] = {
+        "cell": ("ropotter_core.cell", ("Cell", "CellConfig")),
+        "robot": ("ropotter_core.robot", ("KinematicSimBackend",)),
+        "control": ("ropotter_core.control", ("ControlLoop",)),
+        "teleop": ("ropotter_core.teleop", ("parse_browser_message",)),
+        "perception": ("ropotter_core.perception", ("Perception",)),
+        "estimator": ("ropotter_core.estimator", ("MeshEstimator",)),
+        "recorder": ("ropotter_core.data", ("Recorder",)),
+        "policy": ("ropotter_core.policy", ("load_policy",)),
+    }
+
+    def _probe_all(self) -> None:
+        for name, (module, names) in self._PIECES.items():
+            found, why = _probe(module, names)
+            self._pieces[name] = found
+            self.components[name] = Component(name, not why, why or module)
+
+    def _mark(self, name: str, available: bool, detail: str) -> None:
+        self.components[name] = Component(name, available, detail)
+
+    def available(self, name: str) -> bool:
+        return self.components.get(name, Component(name, False)).available
+
+    def component_list(self) -> list[Component]:
+        return list(self.components.values())
+
+    # ----------------------------------------------------------------- life cycle
+    def start(self) -> None:
+        """Build the loop from the pieces present and start its thread (no-op for missing pieces)."""
+        self.config.sessions_dir.mkdir(parents=True, exist_ok=True)
+        if self._worker is None:
+            self._worker = threading.Thread(target=self._work_loop, name="ropotter-worker", daemon=True)
+            self._worker.start()
+        if not self.config.start_loop:
+            return
+        for need in ("cell", "robot", "control"):
+            if not self.available(need):
+                self._error(f"control loop not started: {need} unavailable ({self.components[need].detail})")
+                return
+
+    def stop(self) -> None:
+        self._stop_evt.set()
+        for th in (self._thread, self._worker):
+            if th is not None and th.is_alive():
+                th.join(timeout=5.0)
+        self._thread = None
+        self._worker = None
+
+    def _work_loop(self) -> None:
+        while not self._stop_evt.is_set():
+            try:
+                job = self._work.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                job()
+            except Exception as e:  # a failing piece must not kill the worker: report it
+                self._error(f"worker: {type(e).__name__}: {e}")
+
+    def _error(self, msg: str) -> None:
+        with self._lock:
+            if msg not in self._errors:
+                self._errors = (self._errors + [msg])[-20:]
+
+    def on_update(self, fn: Callable[[], None]) -> None:
+        """Register a cheap callback run after each published tick (e.g. to wake a telemetry task)."""
+        self._listeners.append(fn)
+
+    # ----------------------------------------------------------------- reading
+    def snapshot(self) -> Snapshot:
+        with self._lock:
+            return self._snapshot
+
+    def scene(self) -> SceneData:
+        with self._lock:
+            return self._scene
+
+    def state_dict(self) -> dict[str, Any]:
+        """The state as plain JSON-able values (the API's StateResponse and the telemetry stream)."""
+        with self._lock:
+            s = self._snapshot
+            clay = None
+            if s.clay is not None:
+                clay = {
+                    "outer_diameter_mm": s.clay.outer_diameter * 1e3,
+                    "height_mm": s.clay.height * 1e3,
+                    "wall_thickness_mm": s.clay.wall_thickness * 1e3,
+                    "volume_cm3": s.clay.volume * 1e6,
+                    "collapsed": bool(s.clay.collapsed),
+                }
+            ctrl = self.arbiter.status()
+            ctrl["watchers"] = self.watchers + self.viser_clients
+            return {
+                "t": s.t,
+                "seq": s.seq,
+                "estop": self._estop,
+                "estop_reason": self._estop_reason,
+                "task": self._task,
+                "mass_kg": self._mass,
+                "wheel_rate_hz": s.wheel_rate_hz,
+                "wheel_angle": s.wheel_angle,
+                "finger_position": None if s.finger_position is None else s.finger_position.tolist(),
+                "finger_quat_wxyz": None if s.finger_quat_wxyz is None else s.finger_quat_wxyz.tolist(),
+                "joint_q": None if s.joint_q is None else s.joint_q.tolist(),
+                "safety_reasons": list(s.safety_reasons),
+                "clay": clay,
+                "loop": {
+                    "running": s.loop.running,
+                    "rate_hz": s.loop.rate_hz,
+                    "jitter_p99_ms": s.loop.jitter_p99_ms,
+                    "overruns": s.loop.overruns,
+                    "ticks": s.loop.ticks,
+                },
+                "recording": self._recording_status(),
+                "rollout": self._rollout_status(),
+                "control": ctrl,
+                "observations": self._observations,
+                "errors": list(self._errors),
+            }
+
+    def _recording_status(self) -> dict[str, Any]:
+        c = self.components["recorder"]
+        return {
+            "available": c.available,
+            "active": self._recording["active"],
+            "name": self._recording["name"],
+            "ticks": self._recording["ticks"],
+            "detail": "" if c.available else c.detail,
+        }
+
+    def _rollout_status(self) -> dict[str, Any]:
+        c = self.components["policy"]
+        ok = c.available and self.available("control")
+        return {
+            "available": ok,
+            "active": self._rollout["active"],
+            "checkpoint": self._rollout["checkpoint"],
+            "chunks": self._rollout["chunks"],
+            "last_inference_ms": self._rollout["ms"],
+            "detail": "" if ok else (c.detail if not c.available else self.components["control"].detail),
+        }
+
+    @property
+    def estopped(self) -> bool:
+        with self._lock:
+            return self._estop
+
+    @property
+    def task(self) -> str:
+        with self._lock:
+            return self._task
+
+    def goal_profile(self) -> np.ndarray:
+        """The goal bowl's outer outline in the (r, z) half-plane for the ghost in the 3D view: the
+        task's outer radius up to its height, closed at the wheel. Display only."""
+        d, h = TASKS[self.task]
+        r = d / 2
+        z = np.linspace(0.0, h, 24)
+        # a bowl flares: the wall leans out from ~80 % of the rim radius at the foot to the rim
+        rr = r * (0.8 + 0.2 * np.sqrt(z / h))
+        return np.column_stack([rr, z])
+
+    def note_error(self, msg: str) -> None:
+        """Record a problem for the state panel (bounded list, duplicates kept once)."""
+        self._error(msg)
+
+    def finger_geometry(self) -> Any:
+        """The finger the cell simulates (None until a cell is built)."""
+        cell = getattr(self, "_cell", None)
+        return None if cell is None else cell.config.finger
+
+    def wheel_geometry(self) -> tuple[float, dict[str, tuple[np.ndarray, tuple[int, int, int]]]] | None:
+        """(wheel radius, {marker: (position at wheel angle 0, rgb)}) from the cell's wheel, if any."""
+        cell = getattr(self, "_cell", None)
+        if cell is None:
+            return None
+        from ropotter_core.cell.wheel import MARKER_COLORS
+
+        w = cell.config.wheel
+        markers = {
+            name: (np.array([w.marker_radius * np.cos(a), w.marker_radius * np.sin(a), 0.001]), tuple(MARKER_COLORS[name]))
+            for name, a in w.marker_angles.items()
+        }
+        return float(w.radius), markers
+
+    def robot_base(self) -> np.ndarray | None:
+        """T_W_B of the arm (4x4) when the robot's kinematics are built."""
+        return getattr(self, "_T_W_B", None)
+
+    # ----------------------------------------------------------------- commands
+    def trigger_estop(self, reason: str = "operator") -> None:
+        """Stop at once and latch. Allowed from any client: stopping is never refused."""
+        with self._lock:
+            self._estop = True
+            self._estop_reason = reason or "operator"
+        self._notify()
+
+    def reset_estop(self, client: str | None = None) -> None:
+        self.arbiter.check(client)
+        with self._lock:
+            self._estop = False
+            self._estop_reason = ""
+        self._notify()
+
+    def teleop(self, message: dict, client: str) -> dict[str, Any]:
+        """Handle one browser teleop message from `client`; returns an ack dict for the page."""
+        if not self.arbiter.is_operator(client):
+            raise NotOperator(f"client {client!r} is watching; request control to teleoperate")
+        if not self.available("teleop"):
+            raise NotAvailable(f"browser teleop unavailable: {self.components['teleop'].detail}")
+        msg = self._pieces["teleop"]["parse_browser_message"](message)
+        if self.estopped:
+            return {"accepted": False, "reason": "e-stop latched"}
+        return {"accepted": True, "seq": getattr(msg, "seq", None)}
+
+    def teleop_disconnected(self, client: str) -> None:
+        """A browser went away mid-teleop: drop its input so the arm holds now, not after the dead-man."""
+
+    def reset_clay(self, mass_kg: float, task: str, client: str | None = None) -> None:
+        self.arbiter.check(client)
+        if task not in TASKS:
+            raise ValueError(f"task must be one of {sorted(TASKS)}, got {task!r}")
+        if not (0.05 < mass_kg <= 1.0):
+            raise ValueError(f"mass_kg must be in (0.05, 1.0], got {mass_kg}")
+        if not self.available("cell"):
+            raise NotAvailable(f"cell unavailable: {self.components['cell'].detail}")
+        with self._lock:
+            self._task, self._mass = task, float(mass_kg)
+        self._notify()
+
+    def start_recording(self, name: str | None = None, client: str | None = None) -> str:
+        self.arbiter.check(client)
+        if name is not None:
+            check_name(name)
+        if not self.available("recorder"):
+            raise NotAvailable(f"recording unavailable: {self.components['recorder'].detail}")
+        raise NotAvailable("recording: recorder present but not wired yet")
+
+    def stop_recording(self, client: str | None = None) -> str:
+        self.arbiter.check(client)
+        if not self.available("recorder"):
+            raise NotAvailable(f"recording unavailable: {self.components['recorder'].detail}")
+        raise NotAvailable("recording: recorder present but not wired yet")
+
+    def discard_recording(self, client: str | None = None) -> None:
+        self.arbiter.check(client)
+        if not self.available("recorder"):
+            raise NotAvailable(f"recording unavailable: {self.components['recorder'].detail}")
+        raise NotAvailable("recording: recorder present but not wired yet")
+
+    def label(self, label: str, episode: int | None = None, client: str | None = None) -> None:
+        self.arbiter.check(client)
+        if label not in ("success", "failure"):
+            raise ValueError(f"label must be 'success' or 'failure', got {label!r}")
+        if not self.available("recorder"):
+            raise NotAvailable(f"labels unavailable: {self.components['recorder'].detail}")
+        raise NotAvailable("labels: recorder present but not wired yet")
+
+    def start_rollout(self, checkpoint: str, client: str | None = None) -> None:
+        self.arbiter.check(client)
+        check_name(checkpoint, "checkpoint")
+        path = self.config.checkpoints_dir / checkpoint
+        if not path.exists():
+            known = ", ".join(c["name"] for c in self.checkpoints()) or "none"
+            raise FileNotFoundError(f"unknown checkpoint {checkpoint!r} in {self.config.checkpoints_dir} (known: {known})")
+        st = self._rollout_status()
+        if not st["available"]:
+            raise NotAvailable(f"rollout unavailable: {st['detail']}")
+        raise NotAvailable("rollout: policy present but not wired yet")
+
+    def stop_rollout(self, client: str | None = None) -> None:
+        self.arbiter.check(client)
+        with self._lock:
+            self._rollout["active"] = False
+        self._notify()
+
+    # ----------------------------------------------------------------- sessions & checkpoints
+    def _session_path(self, name: str) -> Path:
+        check_name(name)
+        root = self.config.sessions_dir.resolve()
+        p = (root / name).resolve()
+        if p.parent != root:
+            raise ValueError(f"session name {name!r} leaves the sessions folder")
+        if not p.exists():
+            raise FileNotFoundError(f"no session {name!r} in {self.config.sessions_dir}")
+        return p
+
+    def sessions(self) -> list[dict[str, Any]]:
+        root = self.config.sessions_dir
+        if not root.is_dir():
+            return []
+        out = []
+        for p in sorted(root.iterdir()):
+            if p.name.startswith("."):
+                continue
+            files = [p] if p.is_file() else [f for f in p.rglob("*") if f.is_file()]
+            out.append(
+                {
+                    "name": p.name,
+                    "episodes": _count_episodes(p),
+                    "size_bytes": int(sum(f.stat().st_size for f in files)),
+                    "modified": p.stat().st_mtime,
+                    "labels": _labels(p),
+                }
+            )
+        return out
+
+    def session_archive(self, name: str) -> tuple[str, Iterator[bytes]]:
+        """A session as a zip stream (a zarr store is a folder): (file name, chunks)."""
+        p = self._session_path(name)
+        if p.is_file():
+            return p.name, _file_chunks(p)
+        return f"{p.name}.zip", _zip_chunks(p)
+
+    def checkpoints(self) -> list[dict[str, Any]]:
+        root = self.config.checkpoints_dir
+        if not root.is_dir():
+            return []
+        return [
+            {"name": p.name, "modified": p.stat().st_mtime}
+            for p in sorted(root.iterdir())
+            if not p.name.startswith(".")
+        ]
+
+    # ----------------------------------------------------------------- publishing
+    def _publish(self, snap: Snapshot, scene: SceneData | None = None) -> None:
+        with self._lock:
+            self._seq += 1
+            self._snapshot = replace(snap, seq=self._seq)
+            if scene is not None:
+                self._scene = scene
+        self._notify()
+
+    def _notify(self) -> None:
+        for fn in list(self._listeners):
+            try:
+                fn()
+            except Exception as e:
+                self._error(f"listener: {type(e).__name__}: {e}")
+
+
+def _count_episodes(p: Path) -> int | None:
+    ends = p / "meta" / "episode_ends"
+    if not ends.exists():
+        return None
+    try:
+        import zarr
+
+        return int(zarr.open_array(str(ends), mode="r").shape[0])
+    except Exception:
+        return None
+
+
+def _labels(p: Path) -> list[str]:
+    try:
+        import zarr
+
+        g = zarr.open_group(str(p), mode="r")
+        labels = g.attrs.get("labels")
+        return [str(x) for x in labels] if isinstance(labels, list) else []
+    except Exception:
+        return []
+
+
+def _file_chunks(p: Path, size: int = 1 << 16) -> Iterator[bytes]:
+    with open(p, "rb") as f:
+        while chunk := f.read(size):
+            yield chunk
+
+
+def _zip_chunks(root: Path) -> Iterator[bytes]:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:
+        for f in sorted(root.rglob("*")):
+            if f.is_file():
+                z.write(f, arcname=str(Path(root.name) / f.relative_to(root)))
+    buf.seek(0)
+    while chunk := buf.read(1 << 16):
+        yield chunk
+
+
+def new_token() -> str:
+    return secrets.token_urlsafe(16)
+
+
+def is_local(host: str) -> bool:
+    return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
+

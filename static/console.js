@@ -1,0 +1,211 @@
+// RoPotter operator page: telemetry, control hand-over, keyboard + Gamepad API teleop over /ws/teleop.
+// Lives here (not in viser's add_html, which runs no scripts). Gamepad API needs localhost or HTTPS.
+"use strict";
+
+const params = new URLSearchParams(location.search);
+const TOKEN = params.get("token") || "";
+const CLIENT_ID = sessionStorage.getItem("ropotter-client") ||
+  (() => { const id = "c-" + Math.random().toString(36).slice(2, 10); sessionStorage.setItem("ropotter-client", id); return id; })();
+const SEND_HZ = 25;
+const $ = (id) => document.getElementById(id);
+const state = { last: null, role: "watching", latencyMs: null, teleopAcks: 0, teleopErrors: 0, sent: 0, deadman: false };
+window.ropotter = state;  // for tests and the curious
+
+function q(path) { return TOKEN ? path + (path.includes("?") ? "&" : "?") + "token=" + encodeURIComponent(TOKEN) : path; }
+function wsUrl(path) { return (location.protocol === "https:" ? "wss://" : "ws://") + location.host + q(path); }
+
+function say(text, error = false) {
+  const m = $("message");
+  m.textContent = text;
+  m.classList.toggle("error", error);
+}
+
+async function api(method, path, body) {
+  const headers = { "X-Client-Id": CLIENT_ID };
+  if (TOKEN) headers["Authorization"] = "Bearer " + TOKEN;
+  if (body !== undefined) headers["Content-Type"] = "application/json";
+  const r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  let data = null;
+  try { data = await r.json(); } catch (e) { data = null; }
+  if (!r.ok) {
+    let detail = data && data.detail;
+    if (Array.isArray(detail)) detail = detail.map((d) => (d.loc || []).join(".") + ": " + d.msg).join("; ");
+    say(`${path}: ${detail || r.status}`, true);
+    throw new Error(detail || String(r.status));
+  }
+  if (data && data.detail) say(data.detail);
+  return data;
+}
+
+// ---------------------------------------------------------------- telemetry
+function connectTelemetry() {
+  const ws = new WebSocket(wsUrl("/ws/telemetry"));
+  ws.onopen = () => { $("conn").textContent = "connected"; $("conn").className = "pill ok"; };
+  ws.onclose = () => {
+    $("conn").textContent = "disconnected"; $("conn").className = "pill bad";
+    setTimeout(connectTelemetry, 1000);
+  };
+  ws.onmessage = (ev) => {
+    const msg = JSON.parse(ev.data);
+    if (msg.type === "state") render(msg);
+  };
+}
+
+function mm(v) { return v === null || v === undefined ? "–" : v.toFixed(1); }
+
+function render(s) {
+  state.last = s;
+  const ctl = s.control;
+  state.role = ctl.operator === CLIENT_ID ? "operator" : "watching";
+  $("role").textContent = state.role === "operator" ? "you control" : (ctl.operator ? "watching" : "watching (free)");
+  $("role").className = "pill " + (state.role === "operator" ? "ok" : "");
+  $("control-status").textContent = `operator: ${ctl.operator || "none"} · you: ${CLIENT_ID}` +
+    (ctl.pending ? ` · ${ctl.pending} asks for control` : "") + ` · watchers: ${ctl.watchers}`;
+  $("ctl-grant").hidden = !(state.role === "operator" && ctl.pending);
+  const lp = s.loop;
+  $("loop").textContent = lp.running ? `loop ${lp.rate_hz.toFixed(1)} Hz · ${lp.overruns} overruns` : "loop stopped";
+  $("loop").className = "pill " + (lp.running ? "ok" : "warn");
+  let sess = s.recording.active ? `recording ${s.recording.name} (${s.recording.ticks})` : "idle";
+  if (s.rollout.active) sess += ` · rollout ${s.rollout.checkpoint}`;
+  $("session").textContent = sess;
+  $("session").className = "pill " + (s.recording.active ? "bad" : "");
+  $("estop").classList.toggle("latched", s.estop);
+  $("estop").textContent = s.estop ? "E-STOP LATCHED" : "E-STOP";
+  const c = s.clay;
+  $("clay").textContent = c ? `⌀ ${mm(c.outer_diameter_mm)} mm · h ${mm(c.height_mm)} mm · wall ${mm(c.wall_thickness_mm)} mm · ${c.volume_cm3.toFixed(1)} cm³` +
+    (c.collapsed ? " · COLLAPSED" : "") : "clay: unavailable";
+  $("finger").textContent = s.finger_position ? s.finger_position.map((v) => (v * 1000).toFixed(1)).join(", ") + " mm" : "–";
+}
+
+// ---------------------------------------------------------------- teleop input
+const keys = new Set();
+const KEYMAP = { KeyW: 1, KeyS: 1, KeyA: 1, KeyD: 1, KeyR: 1, KeyF: 1, ArrowUp: 1, ArrowDown: 1, ArrowLeft: 1, ArrowRight: 1 };
+window.addEventListener("keydown", (e) => {
+  if (e.target && (e.target.tagName === "INPUT" || e.target.tagName === "SELECT")) return;
+  if (KEYMAP[e.code]) { keys.add(e.code); e.preventDefault(); }
+});
+window.addEventListener("keyup", (e) => { keys.delete(e.code); });
+window.addEventListener("blur", () => keys.clear());  // a lost focus releases everything: the arm holds
+
+function axis(pos, neg) { return (keys.has(pos) ? 1 : 0) - (keys.has(neg) ? 1 : 0); }
+
+// Axes in the standard gamepad layout: [left x, left y, right x, right y] plus triggers [lt, rt] in 0..1.
+// Keyboard: W/S -> left y (finger +x/-x), A/D -> left x (finger +y/-y), R/F -> triggers (z up/down),
+// arrows -> right stick (tilt). Gamepad dead-man: hold LB (button 4). Keyboard dead-man: any motion key held.
+function readInput() {
+  const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()).filter((p) => p && p.connected) : [];
+  if (pads.length) {
+    const p = pads[0];
+    $("gamepad-status").textContent = "gamepad: " + p.id.slice(0, 40);
+    const b = (i) => (p.buttons[i] ? p.buttons[i].value : 0);
+    return {
+      source: "gamepad",
+      axes: [p.axes[0] || 0, p.axes[1] || 0, p.axes[2] || 0, p.axes[3] || 0, b(6), b(7)],
+      buttons: p.buttons.map((x) => x.pressed),
+      deadman: b(4) > 0.5,
+    };
+  }
+  const lx = -axis("KeyD", "KeyA"), ly = -axis("KeyW", "KeyS");
+  const rx = axis("ArrowRight", "ArrowLeft"), ry = -axis("ArrowUp", "ArrowDown");
+  return {
+    source: "keyboard",
+    axes: [lx, ly, rx, ry, keys.has("KeyF") ? 1 : 0, keys.has("KeyR") ? 1 : 0],
+    buttons: [],
+    deadman: keys.size > 0,
+  };
+}
+
+let teleopWs = null, seq = 0;
+function connectTeleop() {
+  const ws = new WebSocket(wsUrl("/ws/teleop?client_id=" + encodeURIComponent(CLIENT_ID)));
+  teleopWs = ws;
+  ws.onclose = () => { teleopWs = null; setTimeout(connectTeleop, 1000); };
+  ws.onmessage = (ev) => {
+    const msg = JSON.parse(ev.data);
+    if (msg.type === "pong") {
+      state.latencyMs = performance.now() - msg.t_client;
+      $("latency").textContent = `latency ${state.latencyMs.toFixed(0)} ms`;
+    } else if (msg.type === "ack") {
+      state.teleopAcks += 1;
+      if (!msg.accepted) $("teleop-status").textContent = "held: " + (msg.reason || "");
+    } else if (msg.type === "error") {
+      state.teleopErrors += 1;
+      $("teleop-status").textContent = "teleop: " + msg.detail;
+    }
+  };
+}
+
+function sendTeleop() {
+  if (!teleopWs || teleopWs.readyState !== WebSocket.OPEN || state.role !== "operator") return;
+  const inp = readInput();
+  state.deadman = inp.deadman;
+  $("deadman").textContent = inp.deadman ? "held" : "released";
+  $("deadman").className = "pill " + (inp.deadman ? "ok" : "");
+  // while released we still send (deadman false): the server holds the arm and knows we are alive
+  teleopWs.send(JSON.stringify({ type: "teleop", seq: seq++, t_client: Date.now() / 1000, ...inp }));
+  state.sent += 1;
+}
+
+function ping() {
+  if (teleopWs && teleopWs.readyState === WebSocket.OPEN) teleopWs.send(JSON.stringify({ type: "ping", t_client: performance.now() }));
+}
+
+// ---------------------------------------------------------------- lists
+async function refreshSessions() {
+  try {
+    const list = await fetch(q("/api/sessions"), { headers: TOKEN ? { Authorization: "Bearer " + TOKEN } : {} }).then((r) => r.json());
+    const ul = $("sessions");
+    ul.replaceChildren(...list.map((s) => {
+      const li = document.createElement("li");
+      const a = document.createElement("a");
+      a.href = q(`/api/sessions/${encodeURIComponent(s.name)}/download`);
+      a.textContent = s.name;
+      li.append(a, ` · ${s.episodes ?? "?"} episodes · ${(s.size_bytes / 1e6).toFixed(1)} MB`);
+      return li;
+    }));
+  } catch (e) { /* the next refresh retries */ }
+}
+
+async function refreshCheckpoints() {
+  try {
+    const list = await fetch(q("/api/checkpoints"), { headers: TOKEN ? { Authorization: "Bearer " + TOKEN } : {} }).then((r) => r.json());
+    const sel = $("checkpoint");
+    const cur = sel.value;
+    sel.replaceChildren(...list.map((c) => { const o = document.createElement("option"); o.textContent = c.name; return o; }));
+    if (cur) sel.value = cur;
+  } catch (e) { /* retried */ }
+}
+
+async function init() {
+  const h = await fetch("/api/health").then((r) => r.json());
+  $("viser").src = `${location.protocol}//${location.hostname}:${h.viser_port}/`;
+  $("unavailable").replaceChildren(...h.components.filter((c) => !c.available).map((c) => {
+    const li = document.createElement("li"); li.textContent = `${c.name} unavailable: ${c.detail}`; return li;
+  }));
+  const click = (id, fn) => $(id).addEventListener("click", () => fn().catch(() => {}));
+  click("estop", () => api("POST", "/api/estop", { reason: "operator page" }));
+  click("estop-reset", () => api("POST", "/api/estop/reset"));
+  click("ctl-request", () => api("POST", "/api/control/request", { client_id: CLIENT_ID }));
+  click("ctl-release", () => api("POST", "/api/control/release", { client_id: CLIENT_ID }));
+  click("ctl-take", () => api("POST", "/api/control/take", { client_id: CLIENT_ID }));
+  click("ctl-grant", () => api("POST", "/api/control/grant", { client_id: CLIENT_ID, to: state.last.control.pending }));
+  click("rec-start", () => api("POST", "/api/recording/start", $("rec-name").value ? { name: $("rec-name").value } : {}));
+  click("rec-stop", () => api("POST", "/api/recording/stop").then(refreshSessions));
+  click("rec-discard", () => api("POST", "/api/recording/discard"));
+  click("label-success", () => api("POST", "/api/recording/label", { label: "success" }));
+  click("label-failure", () => api("POST", "/api/recording/label", { label: "failure" }));
+  click("roll-start", () => $("checkpoint").value ? api("POST", "/api/rollout/start", { checkpoint: $("checkpoint").value }) : Promise.resolve(say("rollout: no checkpoint to choose (train one first)", true)));
+  click("roll-stop", () => api("POST", "/api/rollout/stop"));
+  click("clay-reset", () => api("POST", "/api/clay/reset", { mass_kg: Number($("mass").value) / 1000, task: $("task").value }));
+  window.addEventListener("gamepadconnected", (e) => { $("gamepad-status").textContent = "gamepad: " + e.gamepad.id.slice(0, 40); });
+  window.addEventListener("gamepaddisconnected", () => { $("gamepad-status").textContent = "gamepad: disconnected (arm holds)"; });
+  connectTelemetry();
+  connectTeleop();
+  setInterval(sendTeleop, 1000 / SEND_HZ);
+  setInterval(ping, 1000);
+  refreshSessions(); refreshCheckpoints();
+  setInterval(refreshSessions, 3000);
+  setInterval(refreshCheckpoints, 10000);
+}
+
+init();

@@ -1,0 +1,192 @@
+"""Console REST + websocket API through FastAPI's TestClient (httpx), on the real service."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zarr
+from fastapi.testclient import TestClient
+
+from app.server import create_app
+from app.service import CellService, ServiceConfig
+
+
+@pytest.fixture
+def dirs(tmp_path):
+    return tmp_path / "sessions", tmp_path / "checkpoints"
+
+
+@pytest.fixture
+def client(dirs):
+    svc = CellService(ServiceConfig(sessions_dir=dirs[0], checkpoints_dir=dirs[1], start_loop=False))
+    with TestClient(create_app(svc, viser_port=None)) as c:
+        yield c
+
+
+def _zarr_session(root, name, ends=(10, 25)):
+    g = zarr.open_group(str(root / name), mode="w")
+    g.create_array("meta/episode_ends", data=np.asarray(ends, dtype=np.int64))
+    g.create_array("data/t", data=np.arange(ends[-1], dtype=np.float64) / 25.0)
+    g.attrs["labels"] = ["success", "failure"]
+
+
+def test_health_lists_components_and_openapi(client):
+    h = client.get("/api/health").json()
+    assert h["ok"] and not h["token_required"]
+    names = {c["name"] for c in h["components"]}
+    assert {"cell", "robot", "control", "teleop", "perception", "recorder", "policy"} <= names
+    for c in h["components"]:
+        assert c["available"] or c["detail"], "an unavailable piece must say why"
+    spec = client.get("/openapi.json").json()
+    for path in ("/api/state", "/api/estop", "/api/recording/start", "/api/rollout/start", "/api/sessions"):
+        assert path in spec["paths"]
+    assert client.get("/docs").status_code == 200
+
+
+def test_state_shape(client):
+    st = client.get("/api/state").json()
+    assert st["task"] == "wide" and st["mass_kg"] == pytest.approx(0.30)
+    assert st["loop"]["running"] in (True, False)
+    assert set(st["recording"]) >= {"available", "active"}
+
+
+def test_estop_latches_until_reset(client):
+    assert client.get("/api/state").json()["estop"] is False
+    assert client.post("/api/estop", json={"reason": "test"}).status_code == 200
+    for _ in range(3):
+        st = client.get("/api/state").json()
+        assert st["estop"] is True and st["estop_reason"] == "test"
+    assert client.post("/api/estop/reset").status_code == 200
+    assert client.get("/api/state").json()["estop"] is False
+
+
+def test_malformed_bodies_are_422_with_reasons(client):
+    r = client.post("/api/clay/reset", json={"mass_kg": "heavy", "task": "vase"})
+    assert r.status_code == 422
+    locs = {tuple(d["loc"]) for d in r.json()["detail"]}
+    assert ("body", "mass_kg") in locs and ("body", "task") in locs
+    r = client.post("/api/clay/reset", json={"mass_kg": -1})
+    assert r.status_code == 422
+    r = client.post("/api/recording/label", json={"label": "maybe"})
+    assert r.status_code == 422
+    r = client.post("/api/clay/reset", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    r = client.post("/api/control/request", json={"client_id": "a", "extra": 1})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "extra"]
+
+
+@pytest.mark.parametrize("name", ["../evil", "a/b", "..", ".hidden", "x\\y"])
+def test_session_name_with_path_refused(client, name):
+    r = client.post("/api/recording/start", json={"name": name})
+    assert r.status_code == 422
+    assert "not a plain name" in r.text
+
+
+def test_download_refuses_paths(client, dirs):
+    dirs[0].mkdir(parents=True, exist_ok=True)
+    (dirs[0].parent / "secret.txt").write_text("no")
+    for bad in ("..", "..%2Fsecret.txt", "%2E%2E"):
+        r = client.get(f"/api/sessions/{bad}/download")
+        assert r.status_code in (400, 404), bad
+        assert "no" != r.text
+
+
+def test_unknown_checkpoint_is_a_clear_404(client, dirs):
+    dirs[1].mkdir(parents=True)
+    (dirs[1] / "wide_dp3").mkdir()
+    r = client.post("/api/rollout/start", json={"checkpoint": "nope"})
+    assert r.status_code == 404
+    assert "unknown checkpoint 'nope'" in r.json()["detail"] and "wide_dp3" in r.json()["detail"]
+    assert [c["name"] for c in client.get("/api/checkpoints").json()] == ["wide_dp3"]
+
+
+def test_sessions_list_and_download(client, dirs):
+    _zarr_session(dirs[0], "demo_wide.zarr")
+    lst = client.get("/api/sessions").json()
+    assert [s["name"] for s in lst] == ["demo_wide.zarr"]
+    assert lst[0]["episodes"] == 2 and lst[0]["labels"] == ["success", "failure"] and lst[0]["size_bytes"] > 0
+    r = client.get("/api/sessions/demo_wide.zarr/download")
+    assert r.status_code == 200 and r.content[:2] == b"PK"
+    import io
+    import zipfile
+
+    names = zipfile.ZipFile(io.BytesIO(r.content)).namelist()
+    assert any(n.startswith("demo_wide.zarr/meta/episode_ends") for n in names)
+    assert client.get("/api/sessions/missing.zarr/download").status_code == 404
+
+
+def test_control_handover_is_explicit(client):
+    assert client.post("/api/control/request", json={"client_id": "alice"}).json()["detail"] == "granted"
+    assert client.post("/api/control/request", json={"client_id": "bob"}).json()["detail"] == "pending"
+    ctl = client.get("/api/control").json()
+    assert ctl["operator"] == "alice" and ctl["pending"] == "bob"
+    # bob watches: commands refused, e-stop still allowed
+    r = client.post("/api/clay/reset", json={"mass_kg": 0.3, "task": "wide"}, headers={"X-Client-Id": "bob"})
+    assert r.status_code == 409 and "watching" in r.json()["detail"]
+    assert client.post("/api/estop", headers={"X-Client-Id": "bob"}).status_code == 200
+    assert client.post("/api/estop/reset", headers={"X-Client-Id": "bob"}).status_code == 409
+    assert client.get("/api/state").json()["estop"] is True
+    assert client.post("/api/estop/reset", headers={"X-Client-Id": "alice"}).status_code == 200
+    # only the operator can grant; then roles swap
+    assert client.post("/api/control/grant", json={"client_id": "bob", "to": "bob"}).status_code == 409
+    assert client.post("/api/control/grant", json={"client_id": "alice", "to": "bob"}).status_code == 200
+    assert client.get("/api/control").json()["operator"] == "bob"
+    # alice cannot take while bob's teleop is connected
+    with client.websocket_connect("/ws/teleop?client_id=bob"):
+        r = client.post("/api/control/take", json={"client_id": "alice"})
+        assert r.status_code == 409
+    # bob's browser went away: alice may take
+    assert client.post("/api/control/take", json={"client_id": "alice"}).status_code == 200
+    assert client.post("/api/control/release", json={"client_id": "alice"}).status_code == 200
+    assert client.get("/api/control").json()["operator"] is None
+
+
+def test_token_required_beyond_localhost(dirs):
+    svc = CellService(ServiceConfig(sessions_dir=dirs[0], checkpoints_dir=dirs[1], start_loop=False))
+    with pytest.raises(ValueError, match="token"):
+        create_app(svc, host="0.0.0.0")
+    with TestClient(create_app(svc, host="0.0.0.0", token="s3cret", viser_port=None)) as c:
+        assert c.get("/api/health").json()["token_required"] is True
+        assert c.get("/api/state").status_code == 401
+        assert c.get("/api/state", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert c.get("/api/state", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+        assert c.get("/api/state?token=s3cret").status_code == 200
+        assert c.post("/api/estop").status_code == 401
+        from starlette.websockets import WebSocketDisconnect
+
+        with pytest.raises(WebSocketDisconnect):
+            with c.websocket_connect("/ws/telemetry") as ws:
+                ws.receive_json()
+        with c.websocket_connect("/ws/telemetry?token=s3cret") as ws:
+            assert ws.receive_json()["type"] == "state"
+
+
+def test_telemetry_websocket_streams_state(client):
+    with client.websocket_connect("/ws/telemetry") as ws:
+        first = ws.receive_json()
+        assert first["type"] == "state" and first["estop"] is False
+        assert client.get("/api/control").json()["watchers"] >= 1
+        client.post("/api/estop", json={"reason": "ws test"})
+        for _ in range(20):
+            msg = ws.receive_json()
+            if msg["estop"]:
+                break
+        assert msg["estop"] is True and msg["estop_reason"] == "ws test"
+        ws.send_json({"type": "ping", "t_client": 123.0})
+        for _ in range(20):
+            msg = ws.receive_json()
+            if msg["type"] == "pong":
+                break
+        assert msg == {"type": "pong", "t_client": 123.0}
+    assert client.get("/api/control").json()["watchers"] == 0
+
+
+def test_teleop_websocket_watcher_refused_and_ping(client):
+    with client.websocket_connect("/ws/teleop?client_id=eve") as ws:
+        ws.send_json({"type": "ping", "t_client": 5})
+        assert ws.receive_json() == {"type": "pong", "t_client": 5}
+        ws.send_json({"type": "teleop", "seq": 0, "axes": [0, 0, 0, 0, 0, 0], "deadman": True})
+        err = ws.receive_json()
+        assert err["type"] == "error" and "watching" in err["detail"]
+        ws.send_text("{broken")
+        assert ws.receive_json()["type"] == "error"
