@@ -1,0 +1,340 @@
+"""Smoothed 2D As-Rigid-As-Possible deformation (paper Eq. 2, after Levi & Gotsman 2015).
+
+Why our own solver: the mesh lives in the cross-section plane, so every rotation is one angle. Written
+as complex numbers (a vertex z = x + i z_W, a rotation u = e^{i theta}), the local step is closed form
+(no SVD, no reflections) and the whole iteration is a handful of vectorised numpy operations plus two
+triangular solves with a factor that is cached per constraint set. ``ropotter bench arap`` measures it
+against Open3D's ``deform_as_rigid_as_possible`` (energy ``Smoothed``) and checks it against libigl.
+
+Energy. Rotations live on vertex cells: the element ``e_k`` of Eq. 2 is the set of edges incident to
+vertex k (its "spokes"), as in Sorkine & Alexa, Levi & Gotsman, Open3D and libigl's SPOKES energy, so
+that lambda = 0 is exactly libigl's ``ARAP_ENERGY_TYPE_SPOKES``::
+
+    E(x, u) = sum_k sum_{j in N(k)} c_kj |(x_k - x_j) - u_k (X_k - X_j)|^2
+            + lambda * sum_k A_k sum_{l in N(k)} w_kl ||R_k - R_l||_F^2
+
+with X the rest mesh M0, x the deformed mesh, c_kj = (cot a + cot b) / 2 the cotangent weights of the
+rest mesh (clamped at 0; a Delaunay M0 built by ``mesh_init`` has none negative, so there they are
+exactly libigl's), A_k the cell's barycentric area (a third of its triangles' area: the paper's
+"triangle area" factor, which makes both terms scale like an area) and w_kl = c_kl the cotangent weight
+of the edge joining the two cells (the paper's dual-mesh weight). In 2D ||R_k - R_l||_F^2 =
+2 |u_k - u_l|^2.
+
+Where Open3D's ``Smoothed`` differs: it weights neighbour rotations uniformly (1 / |N(k)|) times the
+whole surface area instead of c_kl * A_k, updates all rotations at once from the previous iteration's
+neighbours (Jacobi, which need not decrease the energy), averages an edge's cotangents over its
+triangles (a boundary edge weighs twice ours), imposes constraints as identity rows, refactors its
+SparseLU on every call and always starts from the rest shape.
+
+Solver (local-global). Local: with the positions fixed, u_k minimises its terms exactly,
+u_k = normalise(c_k + sum_l s_kl u_l) with c_k = sum_j c_kj (x_k - x_j) conj(X_k - X_j) and
+s_kl = 2 lambda (A_k + A_l) w_kl; neighbouring cells are coupled, so the cells are greedily coloured and
+updated one colour at a time (multi-colour Gauss-Seidel: every update is an exact block minimisation,
+so the energy never increases). Global: with the rotations fixed, the positions solve L_ff x_f =
+b_f - L_fc x_c, where L is the cotangent Laplacian (weights 2 c_kj), f the free and c the constrained
+vertices; eliminating the constrained vertices leaves a symmetric positive definite system (the P1
+stiffness matrix with Dirichlet rows removed), factored once per constraint set with SuperLU and cached.
+Iteration stops when the relative energy decrease falls under ``tol`` or at ``max_iter``.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+
+_CACHE_SIZE = 8
+
+
+@dataclass(frozen=True)
+class ArapSolution:
+    """Result of one ARAP solve: deformed vertices (n,2) m, cell rotation angles (n,) rad, energy history.
+
+    ``energies[0]`` is the energy of the initial guess with its best-fitting rotations, then one value
+    after each local-global iteration (non-increasing).
+    """
+
+    vertices: np.ndarray
+    angles: np.ndarray
+    energies: np.ndarray
+    iterations: int
+    converged: bool
+
+    @property
+    def energy(self) -> float:
+        return float(self.energies[-1])
+
+
+def _as_points2d(name: str, a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"{name} must have shape (N, 2), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return a
+
+
+def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Signed areas (m^2) of 2D triangles, positive when counter-clockwise."""
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    ab, ac = b - a, c - a
+    return 0.5 * (ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0])
+
+
+def greedy_colouring(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Colour the vertices of the graph with edges (i, j) so that no edge joins two equal colours."""
+    nbrs: list[list[int]] = [[] for _ in range(n)]
+    for a, b in zip(i.tolist(), j.tolist(), strict=True):
+        nbrs[a].append(b)
+        nbrs[b].append(a)
+    colour = np.full(n, -1, dtype=np.int64)
+    order = np.argsort([-len(x) for x in nbrs], kind="stable")  # high degree first: fewer colours
+    for v in order.tolist():
+        used = {int(colour[w]) for w in nbrs[v]}
+        c = 0
+        while c in used:
+            c += 1
+        colour[v] = c
+    return colour
+
+
+class SmoothedArap2D:
+    """The rest mesh M0 with everything the solver precomputes once: weights, operators, colouring.
+
+    ``rest_vertices`` (n,2) in metres, ``faces`` (m,3) vertex indices (any orientation; stored CCW),
+    ``lam`` the smoothing weight lambda of Eq. 2 (dimensionless: the area factor carries the units).
+    """
+
+    def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray, lam: float = 0.1) -> None:
+        X = _as_points2d("rest_vertices", rest_vertices)
+        F = np.asarray(faces)
+        if F.ndim != 2 or F.shape[1] != 3 or F.shape[0] == 0:
+            raise ValueError(f"faces must have shape (M, 3) with M >= 1, got {F.shape}")
+        if not np.issubdtype(F.dtype, np.integer):
+            raise ValueError("faces must be integer vertex indices")
+        F = F.astype(np.int64)
+        n = X.shape[0]
+        if F.min() < 0 or F.max() >= n:
+            raise ValueError(f"faces reference vertices outside 0..{n - 1}")
+        if not np.isfinite(lam) or lam < 0:
+            raise ValueError(f"lam (smoothing weight) must be finite and >= 0, got {lam}")
+        area = triangle_areas(X, F)
+        scale2 = float(np.ptp(X, axis=0).max()) ** 2
+        if np.any(np.abs(area) <= 1e-12 * max(scale2, 1e-30)):
+            raise ValueError("faces contain degenerate (zero-area) triangles")
+        F = np.where((area < 0)[:, None], F[:, [0, 2, 1]], F)
+        area = np.abs(area)
+        used = np.zeros(n, dtype=bool)
+        used[F.ravel()] = True
+        if not used.all():
+            raise ValueError(f"{int((~used).sum())} rest vertices belong to no triangle")
+
+        self.rest = X
+        self.faces = F
+        self.face_areas = area
+        self.lam = float(lam)
+        self.n = n
+        z0 = X[:, 0] + 1j * X[:, 1]
+        self._z0 = z0
+
+        # cotangent of the angle at each corner, accumulated onto the opposite edge (half per triangle)
+        ei, ej, cot = [], [], []
+        for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+            va, vb, vc = F[:, a], F[:, b], F[:, c]
+            u1, u2 = X[vb] - X[va], X[vc] - X[va]
+            dot = (u1 * u2).sum(1)
+            cross = u1[:, 0] * u2[:, 1] - u1[:, 1] * u2[:, 0]
+            ei.append(np.minimum(vb, vc))
+            ej.append(np.maximum(vb, vc))
+            cot.append(0.5 * dot / cross)
+        ei, ej, cot = np.concatenate(ei), np.concatenate(ej), np.concatenate(cot)
+        key = ei * n + ej
+        uniq, inv = np.unique(key, return_inverse=True)
+        self.edges = np.column_stack([uniq // n, uniq % n])
+        raw = np.bincount(inv, weights=cot, minlength=len(uniq))
+        # Negative cotangent weights (an obtuse angle opposite a boundary edge) make the energy
+        # unbounded below; clamp them at 0 as Open3D does. M0 from ``mesh_init`` has none, so there the
+        # energy is exactly libigl's.
+        self.clamped_weights = int((raw < 0).sum())
+        self.weights = np.maximum(raw, 0.0)
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        self._i, self._j = i, j
+        m = len(uniq)
+        self._e0 = z0[i] - z0[j]
+        self._we0c = self.weights * np.conj(self._e0)  # c_k contribution per edge: w conj(e0)
+        self.boundary_edges = self.edges[np.bincount(inv, minlength=m) == 1]
+
+        cell_area = np.zeros(n)
+        np.add.at(cell_area, F.ravel(), np.repeat(area / 3.0, 3))
+        self.cell_areas = cell_area
+
+        rows = np.concatenate([i, j])
+        cols = np.concatenate([np.arange(m), np.arange(m)])
+        self._A_abs = sp.csr_matrix((np.ones(2 * m), (rows, cols)), shape=(n, m))
+        self._B = sp.csr_matrix((np.concatenate([np.ones(m), -np.ones(m)]), (rows, cols)), shape=(n, m))
+        w2 = 2.0 * self.weights
+        off = sp.coo_matrix((np.concatenate([-w2, -w2]), (rows, np.concatenate([j, i]))), shape=(n, n))
+        deg = np.bincount(rows, weights=np.concatenate([w2, w2]), minlength=n)
+        self.laplacian = (off + sp.diags(deg)).tocsc()
+
+        s = 2.0 * self.lam * (cell_area[i] + cell_area[j]) * np.maximum(self.weights, 0.0)
+        self.smooth_pair_weights = s
+        self._S = sp.coo_matrix((np.concatenate([s, s]), (rows, np.concatenate([j, i]))), shape=(n, n)).tocsr()
+        colour = greedy_colouring(n, i, j)
+        self.colours = colour
+        self._colour_sets = [np.flatnonzero(colour == c) for c in range(int(colour.max()) + 1)]
+        self._S_rows = [self._S[idx] for idx in self._colour_sets]
+        self._cache: OrderedDict[bytes, tuple] = OrderedDict()
+        self.factorisations = 0
+
+    # ----------------------------------------------------------------- energy and local step
+    def _c(self, z: np.ndarray) -> np.ndarray:
+        dz = z[self._i] - z[self._j]
+        return self._A_abs @ (dz * self._we0c)
+
+    def _local(self, c: np.ndarray, u: np.ndarray | None, sweeps: int) -> np.ndarray:
+        """Rotations minimising the energy for fixed positions (c from ``_c``), starting from ``u``."""
+        mag = np.abs(c)
+        best = np.where(mag > 0, c / np.where(mag > 0, mag, 1.0), 1.0 + 0j)
+        if self.lam == 0.0:
+            return best
+        u = best if u is None else u.copy()
+        for _ in range(sweeps):
+            for idx, S_rows in zip(self._colour_sets, self._S_rows, strict=True):
+                g = c[idx] + S_rows @ u
+                a = np.abs(g)
+                ok = a > 0
+                u[idx[ok]] = g[ok] / a[ok]
+        return u
+
+    def _energy(self, z: np.ndarray, u: np.ndarray) -> float:
+        dz = z[self._i] - z[self._j]
+        r1 = dz - u[self._i] * self._e0
+        r2 = dz - u[self._j] * self._e0
+        e = float(self.weights @ (r1.real**2 + r1.imag**2 + r2.real**2 + r2.imag**2))
+        if self.lam > 0.0:
+            du = u[self._i] - u[self._j]
+            e += float(self.smooth_pair_weights @ (du.real**2 + du.imag**2))
+        return e
+
+    def best_angles(self, vertices: np.ndarray, sweeps: int = 200, tol: float = 1e-13) -> np.ndarray:
+        """Cell rotation angles minimising the energy for the given deformed vertices."""
+        z = self._complex(vertices)
+        c = self._c(z)
+        u = self._local(c, None, 0)
+        if self.lam > 0.0:
+            prev = self._energy(z, u)
+            for _ in range(sweeps):
+                u = self._local(c, u, 1)
+                e = self._energy(z, u)
+                if prev - e <= tol * max(abs(prev), 1e-300):
+                    break
+                prev = e
+        return np.angle(u)
+
+    def energy(self, vertices: np.ndarray, angles: np.ndarray | None = None) -> float:
+        """Eq. 2 for deformed ``vertices`` (n,2); with ``angles`` None, at the best rotations.
+
+        This one function scores every solver (ours, Open3D, libigl) in ``ropotter bench arap``.
+        """
+        z = self._complex(vertices)
+        if angles is None:
+            angles = self.best_angles(vertices)
+        return self._energy(z, np.exp(1j * np.asarray(angles, dtype=float)))
+
+    def _complex(self, vertices: np.ndarray) -> np.ndarray:
+        v = _as_points2d("vertices", vertices)
+        if v.shape[0] != self.n:
+            raise ValueError(f"vertices must have {self.n} rows, got {v.shape[0]}")
+        return v[:, 0] + 1j * v[:, 1]
+
+    # ----------------------------------------------------------------- global step
+    def _factor(self, fixed: np.ndarray) -> tuple:
+        key = fixed.tobytes()
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        free = np.setdiff1d(np.arange(self.n), fixed, assume_unique=True)
+        L = self.laplacian
+        Lff = L[free][:, free].tocsc()
+        Lfc = L[free][:, fixed].tocsr()
+        try:
+            lu = splu(Lff, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        except RuntimeError as e:  # a free part of the mesh attached to no constraint
+            raise ValueError(f"ARAP system is singular for this constraint set: {e}") from e
+        self.factorisations += 1
+        entry = (lu, free, Lfc)
+        self._cache[key] = entry
+        if len(self._cache) > _CACHE_SIZE:
+            self._cache.popitem(last=False)
+        return entry
+
+    def solve(
+        self,
+        fixed_idx: np.ndarray,
+        fixed_pos: np.ndarray,
+        init: np.ndarray | None = None,
+        init_angles: np.ndarray | None = None,
+        max_iter: int = 30,
+        tol: float = 1e-5,
+        sweeps: int = 1,
+    ) -> ArapSolution:
+        """Deform M0 so that vertices ``fixed_idx`` sit at ``fixed_pos`` (k,2), as rigidly as possible.
+
+        ``init`` (n,2) warm-starts the positions (default: the rest shape), ``init_angles`` the
+        rotations; ``sweeps`` is the number of colour sweeps of the coupled local step per iteration.
+        """
+        idx = np.asarray(fixed_idx)
+        if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
+            raise ValueError("fixed_idx must be a non-empty 1-D array of vertex indices")
+        pos = _as_points2d("fixed_pos", fixed_pos)
+        if pos.shape[0] != idx.size:
+            raise ValueError(f"fixed_pos has {pos.shape[0]} rows for {idx.size} fixed_idx")
+        if idx.min() < 0 or idx.max() >= self.n:
+            raise ValueError(f"fixed_idx must lie in 0..{self.n - 1}")
+        order = np.argsort(idx, kind="stable")
+        idx, pos = idx[order].astype(np.int64), pos[order]
+        if np.any(np.diff(idx) == 0):
+            raise ValueError("fixed_idx contains duplicate vertices")
+        if max_iter < 1 or sweeps < 1:
+            raise ValueError("max_iter and sweeps must be >= 1")
+
+        z = self._z0.copy() if init is None else self._complex(init).copy()
+        zc = pos[:, 0] + 1j * pos[:, 1]
+        z[idx] = zc
+        lu, free, Lfc = self._factor(idx)
+        Lzc = Lfc @ zc
+
+        u = None if init_angles is None else np.exp(1j * np.asarray(init_angles, dtype=float))
+        if u is not None and u.shape != (self.n,):
+            raise ValueError(f"init_angles must have shape ({self.n},)")
+        u = self._local(self._c(z), u, sweeps)
+        energies = [self._energy(z, u)]
+        converged = energies[0] <= 1e-300  # already at a rigid image of M0
+        if converged:
+            return ArapSolution(np.column_stack([z.real, z.imag]), np.angle(u), np.asarray(energies), 0, True)
+        it = 0
+        i, j, e0 = self._i, self._j, self._e0
+        for it in range(1, max_iter + 1):  # noqa: B007 - it is reported
+            q = self.weights * (u[i] + u[j]) * e0
+            rhs = (self._B @ q)[free] - Lzc
+            sol = lu.solve(np.column_stack([rhs.real, rhs.imag]))
+            z[free] = sol[:, 0] + 1j * sol[:, 1]
+            u = self._local(self._c(z), u, sweeps)
+            e = self._energy(z, u)
+            energies.append(e)
+            prev = energies[-2]
+            if prev - e <= tol * prev or e <= 1e-14 * energies[0]:
+                converged = True
+                break
+        return ArapSolution(
+            vertices=np.column_stack([z.real, z.imag]),
+            angles=np.angle(u),
+            energies=np.asarray(energies),
+            iterations=it,
+            converged=converged,
+        )

@@ -1,0 +1,80 @@
+"""The finger in the cross-section plane, and the contact step of Algorithm 1 (lines 11-16).
+
+How the finger maps into the cross-section: the clay is axisymmetric and turns under the finger, so in
+one revolution the finger's solid sweeps a solid of revolution, and that is what it carves. The finger
+is a capsule (every point within ``radius`` of its axis segment); each ball of the capsule, revolved
+about the wheel axis, meets any plane through the axis in two discs of the same radius centred at
+(+-r, z), where r is the ball centre's distance from the axis. So the finger's trace in the (x, z)
+cross-section is the union of those discs along the axis segment: a 2D capsule around the curve
+(r(s), z(s)) on the x > 0 side and its mirror image on the x < 0 side, at radius |r| on both sides
+whatever the finger's azimuth. The curve r(s) = |c_xy(s)| is sampled at ``n_samples`` points and
+joined by straight pieces (exact for a vertical finger).
+
+Contact push: a vertex inside that trace moves along the trace's outward surface normal (the
+direction from the nearest point of the axis curve) by exactly its penetration depth plus ``margin``:
+one step leaves it on the surface, outside the finger.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ropotter_core.types import FingerGeometry, Pose
+
+
+@dataclass(frozen=True)
+class FingerTrace:
+    """The finger swept about the wheel axis, in the (r >= 0, z) half-plane: axis polyline and radius."""
+
+    axis_rz: np.ndarray
+    radius: float
+
+    def closest(self, xz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distance (m, negative inside) of (N,2) (x, z) points and the outward unit normals."""
+        p = np.column_stack([np.abs(xz[:, 0]), xz[:, 1]])
+        a, b = self.axis_rz[:-1], self.axis_rz[1:]
+        ab = b - a
+        L2 = np.maximum((ab * ab).sum(1), 1e-30)
+        s = np.clip(((p[:, None, :] - a[None]) * ab[None]).sum(2) / L2, 0.0, 1.0)
+        c = a[None] + s[:, :, None] * ab[None]
+        d = np.linalg.norm(p[:, None, :] - c, axis=2)
+        k = d.argmin(axis=1)
+        rows = np.arange(len(p))
+        dist = d[rows, k]
+        diff = p - c[rows, k]
+        safe = np.where(dist > 1e-12, dist, 1.0)
+        n = np.where((dist > 1e-12)[:, None], diff / safe[:, None], np.array([0.0, 1.0]))
+        sign = np.where(xz[:, 0] < 0, -1.0, 1.0)
+        normal = np.column_stack([n[:, 0] * sign, n[:, 1]])
+        return dist - self.radius, normal
+
+    def contains(self, xz: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        return self.closest(np.asarray(xz, dtype=float))[0] < margin
+
+
+def finger_trace(finger: FingerGeometry, pose: Pose, n_samples: int = 9) -> FingerTrace:
+    """The finger at ``pose`` (in W) revolved about the wheel axis, as seen in the cross-section plane."""
+    a, b = finger.segment(pose)
+    s = np.linspace(0.0, 1.0, n_samples)[:, None]
+    c = a + s * (b - a)
+    return FingerTrace(np.column_stack([np.hypot(c[:, 0], c[:, 1]), c[:, 2]]), float(finger.radius))
+
+
+def push_out(
+    vertices: np.ndarray, trace: FingerTrace, margin: float = 2e-4, movable: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices inside the trace pushed along its surface normal until ``margin`` outside.
+
+    Returns the new (N,2) vertices and the boolean mask of pushed ones; ``movable`` (N,) bool limits
+    which vertices may move (the wheel-attached row may not).
+    """
+    v = np.asarray(vertices, dtype=float)
+    sd, n = trace.closest(v)
+    inside = sd < 0.0
+    if movable is not None:
+        inside &= movable
+    out = v.copy()
+    out[inside] += (margin - sd[inside])[:, None] * n[inside]
+    return out, inside

@@ -1,0 +1,207 @@
+"""RoPotter-Mesh (paper Algorithm 1): a cross-section mesh that remembers what the cameras cannot see.
+
+One ``step`` is lines 7-17 of Algorithm 1 on the current cross-section observation:
+
+* finger points (line 7): the finger pose from forward kinematics of the joint angles, given here as a
+  ``Pose`` in W by the caller (the cell or the robot backend); it becomes the finger's trace in the
+  cross-section plane (``contact.finger_trace``: the finger revolved about the wheel axis, at |r| on
+  both halves of the section);
+* line 8, remove the points inside the finger: for a revolving clay the finger's convex hull at every
+  azimuth of the revolution maps onto that trace, so observed section points inside the trace are
+  dropped (they are clay the finger is carving right now, seen up to one revolution ago);
+* line 9, the partial section: the caller's RoPotter-2D slab (``perception.cross_section.slab_points``)
+  or, in tests, any (N,2) (x, z) array;
+* line 10, MoveVerticesToFit (``fit``), lines 11-16 the contact push (``contact.push_out``), line 17
+  ARAPUpdate against M0 (``arap``), warm-started from the previous mesh and rotations.
+
+Constraints. The wheel-attached bottom row is always fixed. Clay is plastic: where it was last seen or
+last pushed is where it stays until seen or pushed again, so a vertex moved by the fit or by contact
+stays an ARAP constraint at its latest position (``anchors``); ARAP places every other vertex (the
+interior and the never-seen surface) as rigidly as possible with respect to M0. After the solve, free
+vertices that ARAP moved into the finger are pushed out and the solve repeats (``contact_passes``).
+
+Ablations: ``use_contact=False`` (Table I "Mesh w/o Contact") skips the push; ``use_arap=False``
+("Mesh w/o ARAP") moves only the fitted and pushed vertices and leaves the rest where they were.
+
+Failures during a session (a NaN observation, a singular system, a non-finite solve) never raise: the
+estimator keeps its last good mesh and returns it with ``ok=False`` and a flag saying why.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ropotter_core.estimator.arap import SmoothedArap2D, triangle_areas
+from ropotter_core.estimator.contact import finger_trace, push_out
+from ropotter_core.estimator.fit import move_vertices_to_fit
+from ropotter_core.estimator.mesh_init import CrossSectionMesh, build_initial_mesh, validate_cross_section
+from ropotter_core.types import FingerGeometry, Pose
+
+
+@dataclass(frozen=True)
+class MeshEstimatorConfig:
+    """Parameters of RoPotter-Mesh (SI units)."""
+
+    spacing: float = 0.0025  # mesh edge length of M0
+    lam: float = 0.1  # smoothing weight lambda of Eq. 2
+    fit_max_dist: float = 0.004  # farthest a vertex moves onto an observed point in one step
+    contact_margin: float = 2e-4  # pushed vertices end this far outside the finger
+    contact_passes: int = 2  # push + ARAP rounds per step
+    max_iter: int = 10  # ARAP local-global iterations per solve
+    tol: float = 1e-4  # ARAP relative energy tolerance
+    use_contact: bool = True
+    use_arap: bool = True
+    wheel_z: float = 0.0
+    min_points: int = 8  # fewest section points M0 may be built from
+    min_fit_points: int = 3  # fewer observed points than this: no fit this step (flagged)
+    trace_samples: int = 9
+
+    def __post_init__(self) -> None:
+        for name in ("spacing", "fit_max_dist", "tol"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be positive, got {v}")
+        if not np.isfinite(self.lam) or self.lam < 0:
+            raise ValueError(f"lam must be >= 0, got {self.lam}")
+        if self.max_iter < 1 or self.contact_passes < 1:
+            raise ValueError("max_iter and contact_passes must be >= 1")
+
+
+@dataclass(frozen=True)
+class MeshEstimate:
+    """The mesh after one step: vertices (n,2) (x, z) m, faces (m,3), and what happened."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    t: float
+    ok: bool = True
+    flags: tuple[str, ...] = ()
+    n_fit: int = 0
+    n_contact: int = 0
+    n_anchors: int = 0
+    energy: float = 0.0
+    iterations: int = 0
+    inverted: int = 0
+    boundary: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    @property
+    def boundary_polyline(self) -> np.ndarray:
+        """The closed boundary loop (k+1, 2), first vertex repeated."""
+        b = self.vertices[self.boundary]
+        return np.vstack([b, b[:1]])
+
+
+class MeshEstimator:
+    """Algorithm 1: M0 from the first cross-section, then one ``step`` per observation or control tick."""
+
+    def __init__(
+        self,
+        first_cross_section: np.ndarray,
+        finger: FingerGeometry | None = None,
+        config: MeshEstimatorConfig | None = None,
+        t: float = 0.0,
+    ) -> None:
+        self.config = config or MeshEstimatorConfig()
+        self.finger = finger or FingerGeometry()
+        c = self.config
+        self.m0: CrossSectionMesh = build_initial_mesh(
+            first_cross_section, spacing=c.spacing, wheel_z=c.wheel_z, min_points=c.min_points
+        )
+        self.arap = SmoothedArap2D(self.m0.vertices, self.m0.faces, lam=c.lam)
+        n = len(self.m0.vertices)
+        self._vertices = self.m0.vertices.copy()
+        self._angles = np.zeros(n)
+        self._bottom = np.zeros(n, dtype=bool)
+        self._bottom[self.m0.bottom] = True
+        self._anchored = self._bottom.copy()
+        self._candidates = np.setdiff1d(self.m0.boundary, self.m0.bottom)
+        self._last = MeshEstimate(self._vertices.copy(), self.m0.faces, float(t), boundary=self.m0.boundary)
+        self.steps = 0
+        self.failed_steps = 0
+
+    @property
+    def estimate(self) -> MeshEstimate:
+        """The last good estimate."""
+        return self._last
+
+    @property
+    def vertices(self) -> np.ndarray:
+        return self._last.vertices.copy()
+
+    def step(self, observed: np.ndarray | None, finger_pose: Pose | None, t: float) -> MeshEstimate:
+        """Lines 7-17 of Algorithm 1 for one time step; never raises on bad data (see module doc)."""
+        self.steps += 1
+        try:
+            return self._step(observed, finger_pose, float(t))
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError, RuntimeError) as e:
+            self.failed_steps += 1
+            last = self._last
+            return MeshEstimate(
+                last.vertices.copy(), last.faces, float(t), ok=False,
+                flags=("mesh_step_failed", str(e)), n_anchors=int(self._anchored.sum()),
+                boundary=last.boundary,
+            )
+
+    def _step(self, observed: np.ndarray | None, finger_pose: Pose | None, t: float) -> MeshEstimate:
+        c = self.config
+        flags: list[str] = []
+        if not np.isfinite(t):
+            raise ValueError("step time t must be finite")
+        trace = None
+        if finger_pose is not None:
+            trace = finger_trace(self.finger, finger_pose, c.trace_samples)
+        x = self._vertices.copy()
+        anchored = self._anchored.copy()
+        moved = np.zeros(len(x), dtype=bool)
+
+        # lines 8-10: drop points inside the finger, fit the surface to the rest
+        n_fit = 0
+        if observed is not None:
+            obs = validate_cross_section(observed, 0, "observed")
+            if trace is not None and len(obs):
+                obs = obs[~trace.contains(obs)]
+            if len(obs) >= c.min_fit_points:
+                idx, tgt = move_vertices_to_fit(x, self._candidates, obs, c.fit_max_dist)
+                x[idx] = tgt
+                moved[idx] = True
+                n_fit = len(idx)
+            else:
+                flags.append("few_observed_points")
+        # lines 11-16: contact
+        movable = ~self._bottom
+        pushed_any = np.zeros(len(x), dtype=bool)
+        if c.use_contact and trace is not None:
+            x, pushed = push_out(x, trace, c.contact_margin, movable)
+            pushed_any |= pushed
+        anchored |= moved | pushed_any
+
+        # line 17: ARAP against M0
+        energy, iters = 0.0, 0
+        angles = self._angles
+        if c.use_arap:
+            for p in range(c.contact_passes):
+                idx = np.flatnonzero(anchored)
+                sol = self.arap.solve(idx, x[idx], init=x, init_angles=angles, max_iter=c.max_iter, tol=c.tol)
+                x, angles = sol.vertices, sol.angles
+                energy, iters = sol.energy, iters + sol.iterations
+                if not (c.use_contact and trace is not None) or p == c.contact_passes - 1:
+                    break
+                x, pushed = push_out(x, trace, c.contact_margin, movable & ~anchored)
+                if not pushed.any():
+                    break
+                pushed_any |= pushed
+                anchored |= pushed
+        if not np.all(np.isfinite(x)):
+            raise ValueError("mesh update produced non-finite vertices")
+        inverted = int((triangle_areas(x, self.m0.faces) <= 0).sum())
+        if inverted:
+            flags.append("inverted_triangles")
+        self._vertices, self._angles, self._anchored = x, angles, anchored
+        self._last = MeshEstimate(
+            x.copy(), self.m0.faces, t, ok=True, flags=tuple(flags), n_fit=n_fit,
+            n_contact=int(pushed_any.sum()), n_anchors=int(anchored.sum()), energy=energy,
+            iterations=iters, inverted=inverted, boundary=self.m0.boundary,
+        )
+        return self._last
