@@ -78,6 +78,7 @@ class ViserConsole:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._seen: dict[str, int] = {}
+        self._status_hold_until = 0.0
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -178,29 +179,30 @@ class ViserConsole:
     # ------------------------------------------------------------------ gui
     def _build_gui(self) -> None:
         g = self.server.gui
+        g.configure_theme(control_width="small", control_layout="collapsible", dark_mode=True)
         self.gui["estop"] = g.add_button("E-STOP", color="red", icon=None, hint="stop the arm now; latches until reset")
         self.gui["estop_reset"] = g.add_button("Reset e-stop", color="gray")
         self.gui["status"] = g.add_markdown("**connecting…**")
         with g.add_folder("State"):
             self.gui["state"] = g.add_markdown("")
-        with g.add_folder("View"):
+        with g.add_folder("View", expand_by_default=False):
             self.gui["show_cloud"] = g.add_checkbox("merged cloud", True)
             self.gui["show_raw"] = g.add_checkbox("raw frames", False)
             self.gui["show_cs"] = g.add_checkbox("cross-section", True)
             self.gui["show_mesh"] = g.add_checkbox("mesh", True)
             self.gui["show_goal"] = g.add_checkbox("goal ghost", True)
-        with g.add_folder("Recording"):
+        with g.add_folder("Recording", expand_by_default=True):
             self.gui["rec_start"] = g.add_button("Start recording", color="green")
             self.gui["rec_stop"] = g.add_button("Stop recording")
             self.gui["rec_discard"] = g.add_button("Discard recording")
             self.gui["label_success"] = g.add_button("Mark success", color="teal")
             self.gui["label_failure"] = g.add_button("Mark failure", color="orange")
             self.gui["episodes"] = g.add_markdown("")
-        with g.add_folder("Clay"):
+        with g.add_folder("Clay", expand_by_default=False):
             self.gui["mass_g"] = g.add_number("mass (g)", 300.0, min=60.0, max=1000.0, step=10.0)
             self.gui["task"] = g.add_dropdown("task", ("wide", "tall"), initial_value=self.service.task)
             self.gui["reset_clay"] = g.add_button("Reset clay")
-        with g.add_folder("Rollout"):
+        with g.add_folder("Rollout", expand_by_default=False):
             names = tuple(c["name"] for c in self.service.checkpoints()) or ("(no checkpoints)",)
             self.gui["checkpoint"] = g.add_dropdown("checkpoint", names, initial_value=names[0])
             self.gui["ckpt_refresh"] = g.add_button("Refresh checkpoints")
@@ -235,6 +237,7 @@ class ViserConsole:
             except (NotAvailable, NotOperator, ValueError, FileNotFoundError) as e:
                 msg = str(e).strip("'\"")
                 self.gui["status"].content = f"**{self.gui[key].label}:** {msg}"
+                self._status_hold_until = time.monotonic() + 8.0
                 if event.client is not None:
                     event.client.add_notification(self.gui[key].label, msg, color="red", auto_close_seconds=8.0)
 
@@ -340,7 +343,7 @@ class ViserConsole:
         )
         if st["rollout"]["active"]:
             status += f" · rollout {st['rollout']['checkpoint']}"
-        if not self.gui["status"].content.startswith("**") or st["estop"]:
+        if st["estop"] or time.monotonic() > self._status_hold_until:
             if self.gui["status"].content != status:
                 self.gui["status"].content = status
         eps = episodes_markdown(self.service.sessions())
