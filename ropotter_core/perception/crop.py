@@ -1,0 +1,56 @@
+"""Which back-projected points are clay: crop the wheel, the markers, the background and the finger.
+
+Kept: points above the wheel surface by more than ``wheel_clearance`` (depth noise on the wheel must
+not pass for clay), inside a cylinder of ``radius`` about the wheel axis and below ``max_height``
+(the background: table, cell walls, the arm's links), not marker-coloured, and outside the finger
+grown by ``finger_margin`` at the frame's finger pose (Algorithm 1, line 8: the finger is a capsule,
+so its convex hull is itself and the test is exact). The margin covers depth noise on the finger's
+surface and the finger's motion within a frame's exposure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ropotter_core.types import FingerGeometry, Pose
+
+
+@dataclass(frozen=True)
+class CropConfig:
+    wheel_clearance: float = 0.003  # m above the wheel surface z = 0
+    radius: float = 0.12  # m, keep-cylinder about the axis (inside the marker ring)
+    max_height: float = 0.25  # m
+    finger_margin: float = 0.004  # m added to the finger's radius
+
+    def __post_init__(self) -> None:
+        for name in ("radius", "max_height"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"crop {name} must be positive, got {getattr(self, name)}")
+        for name in ("wheel_clearance", "finger_margin"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"crop {name} must be >= 0, got {getattr(self, name)}")
+        if self.max_height <= self.wheel_clearance:
+            raise ValueError("crop max_height must be above wheel_clearance")
+
+
+def clay_mask(
+    points: np.ndarray,
+    cfg: CropConfig,
+    finger: FingerGeometry | None = None,
+    finger_pose: Pose | None = None,
+    exclude: np.ndarray | None = None,
+) -> np.ndarray:
+    """Boolean mask of the (N, 3) points in W that are clay. ``exclude`` marks points already known
+    not to be (the markers)."""
+    z = points[:, 2]
+    keep = (z > cfg.wheel_clearance) & (z < cfg.max_height)
+    keep &= points[:, 0] ** 2 + points[:, 1] ** 2 < cfg.radius**2
+    if exclude is not None:
+        keep &= ~exclude
+    if finger is not None and finger_pose is not None:
+        idx = np.flatnonzero(keep)
+        inside = finger.contains(points[idx], finger_pose, margin=cfg.finger_margin)
+        keep[idx[inside]] = False
+    return keep
