@@ -1,0 +1,694 @@
+r"""Axisymmetric, volume-conserving, quasi-static plastic clay on the wheel.
+
+The paper assumes radial symmetry and quasi-static clay; on a wheel spinning at 3 rev/s the finger
+sweeps a full turn every 13 ticks, so what matters is the finger's volume swept around the axis.
+
+Representation (the (r, z) half-plane, sliced)
+----------------------------------------------
+Height slices k = 0 .. N-1 of thickness dz (z_k = (k + 1/2) dz, slice 0 rests on the wheel). Slice k
+holds one annulus r_in,k <= r <= r_out,k (r_in = 0: solid) -- one ring per height, which is what a
+thrown form looks like. We store it in s = r^2 so that the volume is linear in the state:
+
+    V = pi dz sum_k (s_out,k - s_in,k),       s = r^2.
+
+The finger's sweep per slice
+----------------------------
+The finger is a capsule: all points within rho of the segment c(u) = P0 + u (P1 - P0), u in [0, 1].
+Its section by the plane z is the union over u of discs centred at q(u) = (c_x(u), c_y(u)) with
+radius w(u) = sqrt(rho^2 - (z - c_z(u))^2). Swept around the axis, slice k loses the radial interval
+
+    b_k = max_u (|q(u)| + w(u)),   a_k = max(0, min_u (|q(u)| - w(u))),
+
+over the u where |z_k - c_z(u)| <= rho, and over the sub-poses of the motion (straight-line sub-steps
+of at most ``substep`` metres). The extrema are found by sampling u and refining around the best
+sample (accurate to ~1 um); a safety margin ``cut_margin`` is added.
+
+Where the displaced clay goes
+-----------------------------
+Clay of slice k overlapping [a_k, b_k] is removed: Delta s = |[s_in, s_out] cap [a^2, b^2]|. The
+piece outside the finger (the far side, or the larger piece when the finger cuts a groove; the
+smaller piece is carried along with the push) receives it. A fraction phi goes up the wall, the rest
+shifts the piece's far face along the push (outward: s_out += (1 - phi) Delta s; inward: s_in -= ...):
+
+    phi(t) = phi_max * t_ref / (t_ref + t),     t = r_out - r_in of the receiving piece,
+
+so a thick lump spreads sideways (the opening's diameter grows with the clay available, as the paper
+observes) while a thin wall rises when squeezed. The upward part flows to the top T of the connected
+wall column (slices whose rings overlap) and is laid on it: first widening slice T to the width of
+the ring below it, then new rings of that width in slices T+1, T+2, ..., never inside the finger
+(if the finger covers the top, the clay goes sideways at the top instead). Caps: s_in >= 0 and
+s_out <= R_wheel^2; what a cap refuses flows up. Every transfer moves s-length between slices of
+equal dz, so V is conserved to rounding.
+
+Gravity and failure
+-------------------
+Empty slices under clay are squeezed out (clay above falls onto what is below; nothing is ever
+below z = 0 and slice 0 always rests on the wheel). A wall fails (slumps) where its thickness t_k is
+below (height of wall above it) / lambda or below t_min, or where a ring no longer overlaps the ring
+under it: everything above the failing slice folds down onto it as a thick roll (a ring 3x wider
+centred on it) and ``collapsed`` becomes True.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ropotter_core.types import FingerGeometry, Pose
+
+SHAPES = ("cylinder", "frustum")
+
+
+@dataclass(frozen=True)
+class ClayConfig:
+    """The lump and the model's parameters (SI units)."""
+
+    mass_kg: float = 0.30
+    density_kg_m3: float = 1900.0  # wet stoneware / earthenware clay, 1.8-2.0 g/cm^3
+    shape: str = "cylinder"  # "cylinder" block (default) or "frustum" (top radius 0.7x the base)
+    lump_radius: float = 0.035  # base radius; 300 g -> a 41 mm tall cylinder
+    roughness: float = 0.0003  # hand-made lump: radial wobble per slice (m, std), drawn from the seed
+    dz: float = 0.0005  # slice thickness
+    max_height: float = 0.16  # tallest clay the model holds
+    lift_max: float = 0.9  # phi_max: fraction of displaced clay that rises at a vanishing wall
+    lift_thickness: float = 0.008  # t_ref: wall thickness at which phi = phi_max / 2
+    slump_slenderness: float = 18.0  # lambda: wall height above a slice over its thickness before it buckles
+    slump_min_thickness: float = 0.001  # t_min
+    substep: float = 0.0005  # finger motion per internal sub-step
+    cut_margin: float = 2e-6  # the sweep is grown by this much (m) to absorb the extremum search's error
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.mass_kg) and self.mass_kg > 0):
+            raise ValueError(f"clay mass_kg must be > 0, got {self.mass_kg}")
+        if not (np.isfinite(self.density_kg_m3) and self.density_kg_m3 > 0):
+            raise ValueError(f"clay density_kg_m3 must be > 0, got {self.density_kg_m3}")
+        if self.shape not in SHAPES:
+            raise ValueError(f"clay shape must be one of {SHAPES}, got {self.shape!r}")
+        for name in ("lump_radius", "dz", "max_height", "lift_thickness", "substep"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"clay {name} must be positive and finite, got {v}")
+        if not 0 <= self.lift_max <= 1:
+            raise ValueError(f"clay lift_max must be in [0, 1], got {self.lift_max}")
+        if self.lump_height > self.max_height:
+            raise ValueError(
+                f"clay lump of {self.mass_kg} kg is {self.lump_height * 1e3:.0f} mm tall with lump_radius "
+                f"{self.lump_radius} m: taller than max_height {self.max_height} m"
+            )
+
+    @property
+    def volume(self) -> float:
+        return self.mass_kg / self.density_kg_m3
+
+    @property
+    def lump_height(self) -> float:
+        R = self.lump_radius
+        if self.shape == "cylinder":
+            return self.volume / (np.pi * R * R)
+        r2 = 0.7 * R  # frustum: V = pi h (R^2 + R r + r^2) / 3
+        return 3 * self.volume / (np.pi * (R * R + R * r2 + r2 * r2))
+
+
+@dataclass(frozen=True)
+class ClayState:
+    """Snapshot of the clay. ``profile`` (N, 2): (r_in, r_out) in m of slice k at z = (k + 1/2) dz.
+
+    Slices are contiguous from the wheel (k = 0) up; r_in = 0 means solid. Everything is in W.
+    """
+
+    profile: np.ndarray
+    dz: float
+    collapsed: bool = False
+    version: int = 0
+
+    @property
+    def z(self) -> np.ndarray:
+        return (np.arange(len(self.profile)) + 0.5) * self.dz
+
+    @property
+    def volume(self) -> float:
+        p = self.profile
+        return float(np.pi * self.dz * np.sum(p[:, 1] ** 2 - p[:, 0] ** 2))
+
+    @property
+    def height(self) -> float:
+        return len(self.profile) * self.dz
+
+    @property
+    def outer_diameter(self) -> float:
+        return 2.0 * float(self.profile[:, 1].max()) if len(self.profile) else 0.0
+
+    @property
+    def opening_diameter(self) -> float:
+        """Inner diameter at the rim (0 for a closed top)."""
+        return 2.0 * float(self.profile[-1, 0]) if len(self.profile) else 0.0
+
+    @property
+    def floor_height(self) -> float:
+        """Top of the highest solid slice under the opening (the bowl's floor), m."""
+        solid = np.flatnonzero(self.profile[:, 0] <= 0.0)
+        return float((solid[-1] + 1) * self.dz) if len(solid) else 0.0
+
+    @property
+    def wall_thickness(self) -> float:
+        """Median r_out - r_in over the open slices above the floor; the outer radius for a solid lump."""
+        p = self.profile
+        if len(p) == 0:
+            return 0.0
+        k_floor = int(round(self.floor_height / self.dz))
+        wall = p[k_floor:]
+        if len(wall) == 0:
+            return float(p[:, 1].max())
+        return float(np.median(wall[:, 1] - wall[:, 0]))
+
+    def boundary(self) -> np.ndarray:
+        """The free surface as an (M, 2) chain of (r, z) from the axis at the bottom to the axis at the top.
+
+        Chain: (0, 0) -> outer wall through the slice centres -> rim -> inner wall down -> floor ->
+        axis. A ring without a floor (donut) ends at its inner bottom corner. Includes the base on z = 0.
+        """
+        p, dz = self.profile, self.dz
+        n = len(p)
+        if n == 0:
+            return np.zeros((0, 2))
+        z = self.z
+        H = n * dz
+        pts = [np.array([[p[0, 0], 0.0], [p[0, 1], 0.0]]), np.column_stack([p[:, 1], z]), [[p[-1, 1], H]]]
+        solid = np.flatnonzero(p[:, 0] <= 0.0)
+        k_floor = solid[-1] + 1 if len(solid) else 0  # first open slice above the highest solid one
+        if k_floor == n:  # closed top
+            pts.append([[0.0, H]])
+        else:
+            pts.append([[p[-1, 0], H]])
+            inner = p[k_floor:, 0][::-1]
+            pts.append(np.column_stack([inner, z[k_floor:][::-1]]))
+            if k_floor > 0:
+                pts.append([[0.0, k_floor * dz]])
+            else:
+                pts.append([[p[0, 0], 0.0]])
+        chain = np.vstack([np.asarray(a, dtype=float) for a in pts])
+        keep = np.ones(len(chain), dtype=bool)
+        keep[1:] = np.any(np.abs(np.diff(chain, axis=0)) > 1e-12, axis=1)
+        return chain[keep]
+
+    def mesh(self, n_around: int = 64, tolerance: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Triangle mesh of revolution in W: vertices (V, 3) float64, triangles (F, 3) int32.
+
+        Closed (the base disc included). ``tolerance`` > 0 simplifies the profile first (m, max deviation)
+        and places the ring vertices so the polygon's mean radius matches the circle's.
+        """
+        chain = self.boundary()
+        if tolerance > 0:
+            chain = simplify_polyline(chain, tolerance)
+        return revolve(chain, n_around, area_correct=tolerance > 0)
+
+    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        chain = self.boundary()
+        p0, p1 = chain[:-1], chain[1:]
+        length = np.linalg.norm(p1 - p0, axis=1)
+        return p0, p1, length
+
+    def surface_points(self, n: int, seed: int = 0, include_base: bool = True) -> np.ndarray:
+        """(n, 3) points uniform over the surface area of the solid of revolution."""
+        if n < 0:
+            raise ValueError(f"surface_points n must be >= 0, got {n}")
+        p0, p1, length = self._segments()
+        if not include_base:
+            keep = ~((p0[:, 1] == 0) & (p1[:, 1] == 0))
+            p0, p1, length = p0[keep], p1[keep], length[keep]
+        area = np.pi * (p0[:, 0] + p1[:, 0]) * length
+        rng = np.random.default_rng(seed)
+        seg = rng.choice(len(area), size=n, p=area / area.sum())
+        r0, r1 = p0[seg, 0], p1[seg, 0]
+        # position along the segment with density proportional to r (inverse CDF of a linear density)
+        u = rng.random(n)
+        dr = r1 - r0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.where(np.abs(dr) > 1e-12, (np.sqrt(r0 * r0 + u * (r1 * r1 - r0 * r0)) - r0) / dr, u)
+        pts2 = p0[seg] + f[:, None] * (p1[seg] - p0[seg])
+        phi = rng.random(n) * 2 * np.pi
+        return np.column_stack([pts2[:, 0] * np.cos(phi), pts2[:, 0] * np.sin(phi), pts2[:, 1]])
+
+    def cross_section(self, spacing: float = 0.001, include_base: bool = False) -> np.ndarray:
+        """(M, 2) points (x, z) along the cross-section boundary in the plane y = 0, both sides.
+
+        The base resting on the wheel is left out by default: no camera can see it.
+        """
+        if not (np.isfinite(spacing) and spacing > 0):
+            raise ValueError(f"cross_section spacing must be positive, got {spacing}")
+        p0, p1, length = self._segments()
+        keep = ~((p0[:, 0] == 0) & (p1[:, 0] == 0))  # no points along the axis itself
+        if not include_base:
+            keep &= ~((p0[:, 1] == 0) & (p1[:, 1] == 0))
+        p0, p1, length = p0[keep], p1[keep], length[keep]
+        s_cum = np.concatenate([[0.0], np.cumsum(length)])
+        s = np.arange(0.0, s_cum[-1] + 1e-12, spacing)
+        i = np.clip(np.searchsorted(s_cum, s, side="right") - 1, 0, len(length) - 1)
+        f = np.clip((s - s_cum[i]) / np.maximum(length[i], 1e-15), 0, 1)
+        half = p0[i] + f[:, None] * (p1[i] - p0[i])
+        mirrored = half * np.array([-1.0, 1.0])
+        return np.vstack([mirrored[::-1], half])
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """Boolean mask of (N, 3) points inside the clay (the slice representation, exactly)."""
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        k = np.floor(pts[:, 2] / self.dz).astype(np.int64)
+        ok = (k >= 0) & (k < len(self.profile))
+        kk = np.clip(k, 0, max(len(self.profile) - 1, 0))
+        s = pts[:, 0] ** 2 + pts[:, 1] ** 2
+        if len(self.profile) == 0:
+            return np.zeros(len(pts), dtype=bool)
+        lo = self.profile[kk, 0] ** 2
+        hi = self.profile[kk, 1] ** 2
+        return ok & (s >= lo) & (s <= hi)
+
+
+def simplify_polyline(chain: np.ndarray, tol: float) -> np.ndarray:
+    """Ramer-Douglas-Peucker, all segments split in parallel per pass (a few numpy passes, not recursion)."""
+    n = len(chain)
+    if n <= 2:
+        return chain
+    keep = np.zeros(n, dtype=bool)
+    keep[[0, n - 1]] = True
+    idx = np.arange(n)
+    for _ in range(64):
+        kept = np.flatnonzero(keep)
+        seg = np.searchsorted(kept, idx, side="right") - 1
+        seg = np.clip(seg, 0, len(kept) - 2)
+        a, b = chain[kept[seg]], chain[kept[seg + 1]]
+        ab = b - a
+        L = np.hypot(ab[:, 0], ab[:, 1])
+        ap = chain - a
+        cross = np.abs(ab[:, 0] * ap[:, 1] - ab[:, 1] * ap[:, 0])
+        d = np.where(L > 1e-15, cross / np.maximum(L, 1e-15), np.hypot(ap[:, 0], ap[:, 1]))
+        d[keep] = -1.0
+        # farthest point of each segment
+        order = np.lexsort((-d, seg))
+        first = np.ones(n, dtype=bool)
+        first[1:] = seg[order][1:] != seg[order][:-1]
+        cand = order[first]
+        cand = cand[d[cand] > tol]
+        if len(cand) == 0:
+            break
+        keep[cand] = True
+    return chain[keep]
+
+
+def revolve(chain: np.ndarray, n_around: int, area_correct: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Revolve an (M, 2) (r, z) chain about z. Points on the axis become single pole vertices.
+
+    A chain whose ends are both off the axis is closed back to its start (a ring without a floor).
+    """
+    if n_around < 3:
+        raise ValueError(f"n_around must be >= 3, got {n_around}")
+    m = len(chain)
+    if m < 2:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int32)
+    r, z = chain[:, 0], chain[:, 1]
+    if r[0] > 0 and r[-1] > 0:
+        chain = np.vstack([chain, chain[:1]])
+        r, z = chain[:, 0], chain[:, 1]
+        closed = True
+    else:
+        closed = False
+    m = len(chain)
+    pole = r <= 1e-12
+    scale = 2.0 / (1.0 + np.cos(np.pi / n_around)) if area_correct else 1.0
+    th = np.arange(n_around) * (2 * np.pi / n_around)
+    ct, st = np.cos(th), np.sin(th)
+    # vertex index of (profile point i, angle j)
+    n_per = np.where(pole, 1, n_around)
+    if closed:
+        n_per[-1] = 0  # last point duplicates the first
+    start = np.concatenate([[0], np.cumsum(n_per)[:-1]])
+    if closed:
+        start[-1] = start[0]
+    verts = []
+    for i in range(m - (1 if closed else 0)):
+        if pole[i]:
+            verts.append([[0.0, 0.0, z[i]]])
+        else:
+            rr = r[i] * scale
+            verts.append(np.column_stack([rr * ct, rr * st, np.full(n_around, z[i])]))
+    V = np.vstack(verts)
+    j = np.arange(n_around)
+    j1 = (j + 1) % n_around
+    tris = []
+    for i in range(m - 1):
+        a0, b0 = start[i], start[i + 1]
+        if pole[i] and pole[i + 1]:
+            continue
+        if pole[i]:  # fan from a pole: normals point outward for an anticlockwise-in-(r,z) chain
+            tris.append(np.column_stack([np.full(n_around, a0), b0 + j1, b0 + j]))
+        elif pole[i + 1]:
+            tris.append(np.column_stack([a0 + j, a0 + j1, np.full(n_around, b0)]))
+        else:
+            tris.append(np.column_stack([a0 + j, a0 + j1, b0 + j1]))
+            tris.append(np.column_stack([a0 + j, b0 + j1, b0 + j]))
+    F = np.vstack(tris).astype(np.int32) if tris else np.zeros((0, 3), dtype=np.int32)
+    return V, F
+
+
+def finger_sweep(
+    finger: FingerGeometry, p0: np.ndarray, p1: np.ndarray, z: np.ndarray, n_samples: int = 9
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Radial interval [a, b] (m) the finger sweeps around the axis in each plane z.
+
+    ``p0``, ``p1``: (P, 3) capsule axis end points of the sub-poses. Returns a (Z,), b (Z,), touched (Z,)
+    (the union over sub-poses; ``a``/``b`` are meaningless where not touched).
+    """
+    rho = finger.radius
+    P0 = p0[:, None, None, :]  # (P,1,1,3)
+    D = (p1 - p0)[:, None, None, :]
+    zz = z[None, :, None]
+    dzp = D[..., 2]
+    flat = np.abs(dzp) < 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u1 = np.where(flat, -np.inf, (zz - rho - P0[..., 2]) / np.where(flat, 1.0, dzp))
+        u2 = np.where(flat, np.inf, (zz + rho - P0[..., 2]) / np.where(flat, 1.0, dzp))
+    ulo_raw = np.minimum(u1, u2)
+    uhi_raw = np.maximum(u1, u2)
+    valid = (uhi_raw >= 0) & (ulo_raw <= 1)
+    valid &= ~flat | (np.abs(zz - P0[..., 2]) <= rho)
+    ulo = np.clip(ulo_raw, 0.0, 1.0)
+    uhi = np.clip(uhi_raw, 0.0, 1.0)
+    tgrid = np.linspace(0.0, 1.0, n_samples)[None, None, :]
+    rho2 = rho * rho
+
+    def evaluate(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = P0 + u[..., None] * D
+        w = np.sqrt(np.maximum(rho2 - (zz - c[..., 2]) ** 2, 0.0))
+        q = np.hypot(c[..., 0], c[..., 1])
+        return q + w, q - w
+
+    def extremum(sign: float) -> np.ndarray:
+        u = ulo + (uhi - ulo) * tgrid  # (P,Z,S)
+        f = evaluate(u)[0 if sign > 0 else 1] * sign
+        best = np.argmax(f, axis=-1)[..., None]
+        h = (uhi - ulo) / (n_samples - 1)
+        ub = np.take_along_axis(u, best, axis=-1)
+        u_fine = np.clip(ub + h * np.linspace(-1.0, 1.0, n_samples)[None, None, :], ulo, uhi)
+        f_fine = evaluate(u_fine)[0 if sign > 0 else 1] * sign
+        return np.maximum(f.max(axis=-1), f_fine.max(axis=-1)) * sign
+
+    b = extremum(+1.0)
+    a = np.maximum(extremum(-1.0), 0.0)
+    touched = valid[..., 0]
+    b = np.where(touched, b, -np.inf).max(axis=0)
+    a = np.where(touched, a, np.inf).min(axis=0)
+    return a, b, touched.any(axis=0)
+
+
+class ClayModel:
+    """The clay on the wheel; ``step`` deforms it by one tick of finger motion. See the module docstring."""
+
+    def __init__(self, config: ClayConfig | None = None, wheel_radius: float = 0.15, seed: int = 0) -> None:
+        self.config = config or ClayConfig()
+        if not (np.isfinite(wheel_radius) and wheel_radius > 0):
+            raise ValueError(f"wheel_radius must be positive, got {wheel_radius}")
+        c = self.config
+        if c.lump_radius * (1 + 4 * c.roughness / c.lump_radius) >= wheel_radius:
+            raise ValueError(f"clay lump_radius {c.lump_radius} m does not fit the wheel (radius {wheel_radius} m)")
+        self.wheel_radius = float(wheel_radius)
+        self.seed = int(seed)
+        self.dz = c.dz
+        self.n_slices = int(np.ceil(c.max_height / c.dz))
+        self.lo = np.zeros(self.n_slices)  # s_in = r_in^2
+        self.hi = np.zeros(self.n_slices)  # s_out = r_out^2; empty slice: hi <= lo
+        self.collapsed = False
+        self.version = 0
+        self._build_lump()
+        self.initial_volume = self.volume()
+
+    # ---- set-up -------------------------------------------------------------------------------
+    def _build_lump(self) -> None:
+        c = self.config
+        H = c.lump_height
+        n_full = int(np.floor(H / c.dz))
+        frac = H / c.dz - n_full
+        n = n_full + (1 if frac > 1e-9 else 0)
+        z = (np.arange(n) + 0.5) * c.dz
+        R = np.full(n, c.lump_radius)
+        if c.shape == "frustum":
+            R = c.lump_radius * (1.0 - 0.3 * np.clip(z / H, 0, 1))
+        rng = np.random.default_rng(self.seed)
+        # low-frequency wobble of a hand-made lump (smooth over ~5 mm)
+        wobble = rng.normal(0.0, 1.0, n)
+        k = max(1, int(0.005 / c.dz))
+        wobble = np.convolve(wobble, np.ones(k) / np.sqrt(k), mode="same")
+        R = R + c.roughness * wobble
+        s = R * R
+        if frac > 1e-9:
+            s[-1] *= frac  # partial top slice: same volume as a partial height
+        s *= c.volume / (np.pi * c.dz * s.sum())  # exact mass
+        self.lo[:] = 0.0
+        self.hi[:] = 0.0
+        self.hi[:n] = s
+
+    # ---- queries ------------------------------------------------------------------------------
+    def n_used(self) -> int:
+        nz = np.flatnonzero(self.hi > self.lo)
+        return int(nz[-1] + 1) if len(nz) else 0
+
+    def volume(self) -> float:
+        return float(np.pi * self.dz * np.sum(np.maximum(self.hi - self.lo, 0.0)))
+
+    def state(self) -> ClayState:
+        n = self.n_used()
+        prof = np.column_stack([np.sqrt(self.lo[:n]), np.sqrt(np.maximum(self.hi[:n], self.lo[:n]))])
+        return ClayState(profile=prof, dz=self.dz, collapsed=self.collapsed, version=self.version)
+
+    # ---- the step -----------------------------------------------------------------------------
+    def step(self, finger: FingerGeometry, pose_from: Pose | None, pose_to: Pose) -> None:
+        """Carve the volume the finger sweeps around the axis moving from ``pose_from`` to ``pose_to``."""
+        if pose_from is None:
+            pose_from = pose_to
+        a0, a1 = finger.segment(pose_from)
+        b0, b1 = finger.segment(pose_to)
+        for name, pts in (("pose_from", (a0, a1)), ("pose_to", (b0, b1))):
+            low = min(pts[0][2], pts[1][2]) - finger.radius
+            if low < -1e-9:
+                raise ValueError(f"finger {name} puts the finger below the wheel surface (lowest point z = {low:.4f} m)")
+        c = self.config
+        n_used = self.n_used()
+        top_z = n_used * self.dz
+        zmin = min(a0[2], a1[2], b0[2], b1[2]) - finger.radius
+        if zmin >= top_z:
+            return  # above the clay: nothing to touch
+        rmin = min(_seg_axis_dist(a0, a1), _seg_axis_dist(b0, b1)) - finger.radius
+        if n_used and rmin > np.sqrt(self.hi[:n_used].max()):
+            return  # outside the clay's reach
+        n_sub = int(np.ceil(max(np.linalg.norm(b0 - a0), np.linalg.norm(b1 - a1)) / c.substep))
+        n_sub = min(max(n_sub, 1), 64)
+        f = np.linspace(0.0, 1.0, n_sub + 1)[:, None]
+        p0 = a0 + f * (b0 - a0)
+        top = a1 + f * (b1 - a1)
+        axis = top - p0
+        axis *= finger.length / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+        p1 = p0 + axis
+        zmax = max(p0[:, 2].max(), p1[:, 2].max()) + finger.radius
+        # slices that can be carved, plus a band above the clay where deposits must avoid the finger
+        k0 = max(int(np.floor(zmin / self.dz)), 0)
+        k1 = min(int(np.ceil(zmax / self.dz)) + 1, self.n_slices, n_used + 80)
+        if k1 <= k0:
+            return
+        z = (np.arange(k0, k1) + 0.5) * self.dz
+        a, b, touched = finger_sweep(finger, p0, p1, z)
+        fa = np.full(self.n_slices, np.inf)
+        fb = np.full(self.n_slices, -np.inf)
+        m = c.cut_margin
+        fa[k0:k1] = np.where(touched, np.maximum(a - m, 0.0) ** 2, np.inf)
+        fb[k0:k1] = np.where(touched, (b + m) ** 2, -np.inf)
+        self._fa, self._fb, self._k0, self._k1 = fa, fb, k0, k1
+        changed = False
+        for _ in range(4):
+            if not self._carve(k0, k1):
+                break
+            changed = True
+        if changed:
+            self.version += 1
+            self._check_slump()
+
+    def _carve(self, k0: int, k1: int) -> bool:
+        """One cut-and-deposit pass over slices [k0, k1). Returns whether any clay was inside the finger."""
+        lo, hi = self.lo[k0:k1], self.hi[k0:k1]
+        A, B = self._fa[k0:k1], self._fb[k0:k1]
+        nonempty = hi > lo
+        ov = np.minimum(hi, B) - np.maximum(lo, A)
+        cut = nonempty & (ov > 0)
+        if not cut.any():
+            return False
+        c = self.config
+        S_wheel = self.wheel_radius**2
+        idx = np.flatnonzero(cut)
+        lo_c, h, a, bb, o = lo[idx], hi[idx], A[idx], B[idx], ov[idx]
+        left = np.maximum(np.minimum(h, a) - lo_c, 0.0)
+        right = np.maximum(h - np.maximum(lo_c, bb), 0.0)
+        keep_right = (right > 0) & (right >= left)
+        keep_left = (left > 0) & ~keep_right
+        orphan = ~keep_right & ~keep_left
+        recv = o + np.where(keep_right, left, np.where(keep_left, right, 0.0))
+        new_lo = np.where(keep_right, np.maximum(lo_c, bb), lo_c)
+        new_hi = np.where(keep_left, np.minimum(h, a), h)
+        t = np.sqrt(new_hi) - np.sqrt(new_lo)
+        phi = c.lift_max * c.lift_thickness / (c.lift_thickness + t)
+        lateral = (1.0 - phi) * recv
+        up = phi * recv
+        new_hi = np.where(keep_right, new_hi + lateral, new_hi)
+        new_lo = np.where(keep_left, new_lo - lateral, new_lo)
+        over = np.maximum(new_hi - S_wheel, 0.0) + np.maximum(-new_lo, 0.0)
+        new_hi = np.minimum(new_hi, S_wheel)
+        new_lo = np.maximum(new_lo, 0.0)
+        up = np.where(orphan, h - lo_c, up + over)
+        new_lo = np.where(orphan, 0.0, new_lo)
+        new_hi = np.where(orphan, 0.0, new_hi)
+        gk = idx + k0
+        self.lo[gk] = new_lo
+        self.hi[gk] = new_hi
+        # sources of the upward flow, in global slice indices
+        src = gk.copy()
+        if orphan.any():
+            src = self._compact(src, orphan)
+        self._deposit_up(src, up)
+        return True
+
+    def _compact(self, src: np.ndarray, orphan: np.ndarray) -> np.ndarray:
+        """Squeeze out empty slices under clay (the clay above falls). Returns sources remapped."""
+        n = self.n_slices
+        full = self.hi > self.lo
+        shift = np.cumsum(~full)  # empty slices at or below each index
+        order = np.flatnonzero(full)
+        m = len(order)
+        lo = np.zeros(n)
+        hi = np.zeros(n)
+        lo[:m] = self.lo[order]
+        hi[:m] = self.hi[order]
+        self.lo[:] = lo
+        self.hi[:] = hi
+        # an emptied slice hands its clay to what now sits just below where it was
+        new_src = src - shift[src]
+        return np.clip(new_src, 0, max(m - 1, 0))
+
+    def _column_tops(self, n_used: int) -> np.ndarray:
+        lo, hi = self.lo[: n_used + 1], self.hi[: n_used + 1]
+        conn = (np.minimum(hi[:-1], hi[1:]) > np.maximum(lo[:-1], lo[1:])) & (hi[1:] > lo[1:])
+        stop = np.where(conn, n_used, np.arange(n_used))
+        return np.minimum.accumulate(stop[::-1])[::-1]
+
+    def _deposit_up(self, src: np.ndarray, up: np.ndarray) -> None:
+        sel = up > 0
+        if not sel.any():
+            return
+        n_used = self.n_used()
+        if n_used == 0:  # everything was carved: lay it back on the wheel as a disc
+            self.hi[0] = up.sum()
+            self.lo[0] = 0.0
+            return
+        tops = self._column_tops(n_used)
+        src = np.clip(src[sel], 0, n_used - 1)
+        T = tops[src]
+        vol = np.bincount(T, weights=up[sel])
+        for t_idx in np.flatnonzero(vol > 0):
+            self._lay_on_top(int(t_idx), float(vol[t_idx]))
+
+    def _lay_on_top(self, T: int, V: float) -> None:
+        lo, hi, fa, fb = self.lo, self.hi, self._fa, self._fb
+        S_wheel = self.wheel_radius**2
+        j = T
+        while V > 0:
+            # the ring below sets the width the wall continues with
+            if j >= 1 and hi[j - 1] > lo[j - 1]:
+                r0, r1 = lo[j - 1], hi[j - 1]
+            else:
+                r0, r1 = lo[j], hi[j]
+            if j == T:
+                need = (r1 - r0) - (hi[j] - lo[j])
+                if need > 0:  # widen the top slice toward the ring below, away from the finger
+                    add = min(need, V)
+                    self._spread(j, add)
+                    V -= add
+                j += 1
+                continue
+            if j >= self.n_slices:
+                hi[j - 1] = min(hi[j - 1] + V, max(S_wheel, hi[j - 1] + V))
+                return
+            # free part of [r0, r1] in slice j
+            # free part of [r0, r1] in slice j; a partial ring climbs along the finger's face
+            g0, g1, side = r0, r1, 0
+            if np.isfinite(fa[j]) and fb[j] > fa[j]:
+                inner, outer = (r0, min(r1, fa[j])), (max(r0, fb[j]), r1)
+                if outer[1] - outer[0] >= inner[1] - inner[0]:
+                    (g0, g1), side = outer, +1
+                else:
+                    (g0, g1), side = inner, -1
+            free = g1 - g0
+            if free <= 1e-12 or hi[j] > lo[j]:
+                # the finger covers the top (or the slice is taken): spread sideways at the top slice
+                self._spread(j - 1, V)
+                return
+            put = min(V, free)
+            if side > 0:
+                lo[j], hi[j] = g0, g0 + put
+            elif side < 0:
+                lo[j], hi[j] = g1 - put, g1
+            else:
+                mid = 0.5 * (g0 + g1)
+                lo[j], hi[j] = mid - put / 2, mid + put / 2
+            V -= put
+            j += 1
+
+    def _spread(self, k: int, V: float) -> None:
+        """Extend slice k's faces away from the finger by V (s-length)."""
+        lo, hi, fa, fb = self.lo, self.hi, self._fa, self._fb
+        finger_in = np.isfinite(fa[k]) and fb[k] > fa[k]
+        if finger_in and fb[k] <= lo[k]:  # finger inside: grow outward
+            hi[k] += V
+        elif finger_in and fa[k] >= hi[k]:  # finger outside: grow inward, then outward if at the axis
+            take = min(V, lo[k])
+            lo[k] -= take
+            hi[k] += V - take
+        else:
+            take = min(V / 2, lo[k])
+            lo[k] -= take
+            hi[k] += V - take
+
+    def _check_slump(self) -> None:
+        c = self.config
+        n = self.n_used()
+        if n < 2:
+            return
+        lo, hi = self.lo[:n], self.hi[:n]
+        tops = self._column_tops(n)
+        t = np.sqrt(hi) - np.sqrt(lo)
+        above = (tops - np.arange(n)) * self.dz
+        thin = (lo > 0) & (above > 0.005) & ((t * c.slump_slenderness < above) | (t < c.slump_min_thickness))
+        # the ring above slice k does not overlap it: an overhang with nothing under it
+        unsupported = np.concatenate([tops[:-1] == np.arange(n - 1), [False]])
+        fail = np.flatnonzero(thin | unsupported)
+        if len(fail) == 0:
+            return
+        k = int(fail[0])
+        V = float(np.sum(hi[k + 1 : n] - lo[k + 1 : n]))
+        width = max(3.0 * V / max(n - k - 1, 1), hi[k] - lo[k])
+        mid = 0.5 * (lo[k] + hi[k])
+        r0 = max(mid - width / 2, 0.0)
+        self.lo[k + 1 : n] = 0.0
+        self.hi[k + 1 : n] = 0.0
+        j = k + 1
+        while V > 1e-18 and j < self.n_slices:
+            put = min(V, width)
+            self.lo[j] = r0
+            self.hi[j] = r0 + put
+            V -= put
+            j += 1
+        self.collapsed = True
+        self.version += 1
+
+
+def _seg_axis_dist(p: np.ndarray, q: np.ndarray) -> float:
+    """Distance from the z axis to the segment pq (in the xy projection)."""
+    d = (q - p)[:2]
+    dd = d @ d
+    u = 0.0 if dd < 1e-18 else float(np.clip(-(p[:2] @ d) / dd, 0.0, 1.0))
+    return float(np.hypot(*(p[:2] + u * d)))
