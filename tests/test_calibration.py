@@ -78,7 +78,9 @@ def test_recovers_true_pose_from_perturbed_extrinsics(seed):
     R_err = Rotation.from_matrix(cal.T_W_C[:3, :3] @ T_W_C[:3, :3].T).magnitude()
     assert np.degrees(R_err) < 0.5
     assert fit.omega == pytest.approx(2 * np.pi * RPS, rel=1e-3)
-    assert fit.radii["green"] == pytest.approx(0.13, abs=5e-4) and fit.radii["blue"] == pytest.approx(0.131, abs=5e-4)
+    assert fit.radii["green"] == pytest.approx(0.13, abs=5e-4) and fit.radii["blue"] == pytest.approx(
+        0.131, abs=5e-4
+    )
     assert abs(abs(fit.marker_phase["blue"]) - np.pi) < np.radians(0.5)
     assert fit.rms_m < 0.003
 
@@ -88,7 +90,9 @@ def test_two_cameras_agree_on_the_reference_direction():
     cams = []
     for serial, eye, seed in (("TOP", [0.0, -0.1, 0.6], 3), ("SIDE", [0.5, 0.1, 0.25], 4)):
         T_W_C = camera_looking_at_wheel(eye)
-        cal, _ = calibrate_camera(serial, tracks(T_R_W, serial, seed=seed, phase0=0.7), T_R_W @ T_W_C, t_ref=0.0)
+        cal, _ = calibrate_camera(
+            serial, tracks(T_R_W, serial, seed=seed, phase0=0.7), T_R_W @ T_W_C, t_ref=0.0
+        )
         cams.append((cal, T_W_C))
     # with the wheel at 0.7 rad at t_ref, both recovered frames are the true W turned by 0.7 rad
     Rz = pose([0, 0, 0.7], [0, 0, 0])
@@ -130,8 +134,10 @@ def test_bad_tracks_are_refused():
 
 def test_save_load_round_trip_and_serial_check(tmp_path):
     cal = Calibration(
-        (CameraCalibration("111", pose([0.1, 0.2, 0.3], [0.1, 0.2, 0.5]), rms_m=0.001, n_points=80),
-         CameraCalibration("222", pose([1.0, 0, 0], [0.4, 0, 0.2]))),
+        (
+            CameraCalibration("111", pose([0.1, 0.2, 0.3], [0.1, 0.2, 0.5]), rms_m=0.001, n_points=80),
+            CameraCalibration("222", pose([1.0, 0, 0], [0.4, 0, 0.2])),
+        ),
         {"green": np.array([1.0, 0, 0]), "blue": np.array([-1.0, 0, 0])},
         t_ref=1.5,
         source="sim",

@@ -36,7 +36,9 @@ def scene_frame(k: int, t: float, scale: float = 0.0001) -> CameraFrame:
     return CameraFrame("sim", depth, scale, color, K, np.eye(4), t, k)
 
 
-def make_camera(serial: str = "SW0001", drift_ppm: float = 0.0, **cfg) -> tuple[SoftwareCamera, RealSenseCamera]:
+def make_camera(
+    serial: str = "SW0001", drift_ppm: float = 0.0, **cfg
+) -> tuple[SoftwareCamera, RealSenseCamera]:
     sw = SoftwareCamera(serial, K, fps=FPS, depth_units=0.0001, drift_ppm=drift_ppm)
     cam = RealSenseCamera(serial, sw.opener, RealSenseConfig(width=K.width, height=K.height, fps=FPS, **cfg))
     cam.open()
@@ -105,7 +107,9 @@ def test_points_land_in_the_wheel_frame_through_the_calibration():
     T[:3, 3] = [0.0, 0.0, 0.6]
     cal = Calibration((CameraCalibration("SW0001", T),), {"green": np.array([1.0, 0, 0])})
     sw = SoftwareCamera("SW0001", K, fps=FPS, depth_units=0.0001)
-    src = RealSenseSource.open(["SW0001"], cal, RealSenseConfig(width=96, height=72, fps=FPS), opener=sw.opener)
+    src = RealSenseSource.open(
+        ["SW0001"], cal, RealSenseConfig(width=96, height=72, fps=FPS), opener=sw.opener
+    )
     assert isinstance(src, CameraSource)
     frames = []
     for k in range(4):
@@ -207,8 +211,12 @@ def test_exposure_is_set_on_the_sensors_and_bad_values_refused():
 
 @pytest.mark.parametrize(
     "kw, match",
-    [({"fps": 0}, "fps"), ({"width": 12.5}, "width"), ({"depth_units": 0.0}, "depth_units"),
-     ({"color_exposure_us": float("nan")}, "color_exposure_us")],
+    [
+        ({"fps": 0}, "fps"),
+        ({"width": 12.5}, "width"),
+        ({"depth_units": 0.0}, "depth_units"),
+        ({"color_exposure_us": float("nan")}, "color_exposure_us"),
+    ],
 )
 def test_config_rejects_bad_values(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -243,3 +251,27 @@ def test_clock_rejects_backward_and_non_finite_stamps_without_state_change():
     assert clock.last_hw == 1.0 and clock.map(1.04) == pytest.approx(5.04)
     with pytest.raises(ValueError, match="n_init"):
         ClockConfig(n_init=0)
+
+
+def test_two_cameras_come_out_in_time_order_despite_late_delivery():
+    cfg = RealSenseConfig(width=K.width, height=K.height, fps=FPS)
+    a = SoftwareCamera("AAA", K, fps=FPS, depth_units=0.0001)
+    b = SoftwareCamera("BBB", K, fps=FPS, depth_units=0.0001)
+    openers = {"AAA": a.opener, "BBB": b.opener}
+    src = RealSenseSource.open(["AAA", "BBB"], None, cfg, opener=lambda s, c: openers[s](s, c))
+    out, pending_b = [], []
+    for k in range(40):
+        t = 3.0 + k * DT
+        a.push(scene_frame(k, t))
+        pending_b.append(scene_frame(k, t))
+        if k < 5 or k % 4 == 3:  # B's USB delivers in bursts: three frames at once, late
+            for f in pending_b:
+                b.push(f)
+            pending_b = []
+        out += src.frames(t)
+    ts = [f.t for f in out]
+    assert ts == sorted(ts)
+    got = {(f.camera_id, f.index) for f in out}
+    assert {i for c, i in got if c == "BBB"} >= set(range(2, 36))  # none lost, pairing aside
+    assert {i for c, i in got if c == "AAA"} >= set(range(2, 36))
+    src.close()

@@ -363,9 +363,7 @@ def calibrate_camera(
     T_W_C = np.linalg.inv(fit.T_R_W) @ T_R_C
     U, _, Vt = np.linalg.svd(T_W_C[:3, :3])  # re-orthonormalise rounding away
     T_W_C[:3, :3] = U @ Vt
-    cal = CameraCalibration(
-        serial, T_W_C, fit.rms_m, fit.n_points, fit.radii, fit.marker_phase, fit.omega
-    )
+    cal = CameraCalibration(serial, T_W_C, fit.rms_m, fit.n_points, fit.radii, fit.marker_phase, fit.omega)
     return cal, fit
 
 

@@ -122,7 +122,9 @@ class ClockSync:
             hs, ds = np.array(self._buckets).T
             b, a = np.polyfit(hs - hs[0], ds, 1)
             if abs(b) > c.max_drift:
-                self.problems.append(f"clock drift {b * 1e6:.0f} ppm beyond {c.max_drift * 1e6:.0f} ppm: ignored")
+                self.problems.append(
+                    f"clock drift {b * 1e6:.0f} ppm beyond {c.max_drift * 1e6:.0f} ppm: ignored"
+                )
                 return
             # lower envelope: shift the line down so no bucket minimum lies below it
             a -= max(0.0, float(np.max(a + b * (hs - hs[0]) - ds)))

@@ -326,7 +326,10 @@ class RealSenseCamera:
         if self._stream is None:
             return out
         for key, s in self._stream.sensors().items():
-            auto = s.supports(rs.option.enable_auto_exposure) and s.get_option(rs.option.enable_auto_exposure) > 0
+            auto = (
+                s.supports(rs.option.enable_auto_exposure)
+                and s.get_option(rs.option.enable_auto_exposure) > 0
+            )
             manual = not auto and s.supports(rs.option.exposure)
             out[key] = float(s.get_option(rs.option.exposure)) * EXPOSURE_UNIT_US[key] if manual else None
         return out
@@ -451,11 +454,18 @@ def _replace(cfg: RealSenseConfig, **kw: Any) -> RealSenseConfig:
 class RealSenseSource:
     """Several RealSense cameras behind ``CameraSource``: ``frames(t)`` drains every camera."""
 
-    def __init__(self, cameras: Sequence[RealSenseCamera], calibration: Calibration | None = None) -> None:
+    def __init__(
+        self, cameras: Sequence[RealSenseCamera], calibration: Calibration | None = None, hold_s: float = 0.1
+    ) -> None:
         if not cameras:
             raise ValueError("RealSenseSource needs at least one camera")
+        if not np.isfinite(hold_s) or hold_s < 0:
+            raise ValueError(f"hold_s must be >= 0, got {hold_s}")
         self.cameras = list(cameras)
         self.calibration = calibration
+        self.hold_s = hold_s
+        self._held: list[CameraFrame] = []
+        self._newest: dict[str, float] = {}
         if calibration is not None:
             calibration.require_serials([c.serial for c in self.cameras])
             for c in self.cameras:
@@ -469,6 +479,7 @@ class RealSenseSource:
         config: RealSenseConfig | None = None,
         opener: Opener | None = None,
         t: float | None = None,
+        hold_s: float = 0.1,
     ) -> RealSenseSource:
         """Open cameras by serial (all connected when none given). Without ``opener``, real devices."""
         if opener is None:
@@ -488,16 +499,30 @@ class RealSenseSource:
             for c in opened:
                 c.close()
             raise
-        return cls(cams, calibration)
+        return cls(cams, calibration, hold_s=hold_s)
 
     @property
     def serials(self) -> list[str]:
         return [c.serial for c in self.cameras]
 
     def frames(self, t: float) -> list[CameraFrame]:
-        out: list[CameraFrame] = []
+        """Frames of all cameras in time order.
+
+        Cameras deliver with different latencies, and perception drops a frame older than one it
+        already took. So a frame is held until every connected camera has delivered one at least as
+        new, or until it is ``hold_s`` old (a camera that stalls must not block the others).
+        """
         for cam in self.cameras:
-            out.extend(cam.poll(t))
+            for f in cam.poll(t):
+                self._newest[cam.serial] = max(self._newest.get(cam.serial, -np.inf), f.t)
+                self._held.append(f)
+        if not self._held:
+            return []
+        live = [self._newest.get(c.serial, -np.inf) for c in self.cameras if c.connected]
+        horizon = max(min(live) if live else -np.inf, t - self.hold_s)
+        self._held.sort(key=lambda f: f.t)
+        n = sum(1 for f in self._held if f.t <= horizon)
+        out, self._held = self._held[:n], self._held[n:]
         return out
 
     def health(self) -> list[CameraHealth]:

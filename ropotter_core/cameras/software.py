@@ -103,7 +103,13 @@ class SoftwareCamera:
         ):
             vs = rs.video_stream()
             vs.type, vs.index, vs.uid = kind, 0, uid
-            vs.width, vs.height, vs.fps, vs.bpp, vs.fmt = self.intrinsics.width, self.intrinsics.height, self.fps, bpp, fmt
+            vs.width, vs.height, vs.fps, vs.bpp, vs.fmt = (
+                self.intrinsics.width,
+                self.intrinsics.height,
+                self.fps,
+                bpp,
+                fmt,
+            )
             vs.intrinsics = K
             streams[kind] = sensor.add_video_stream(vs, True)
             sensor.add_option(rs.option.enable_auto_exposure, _option_range(0, 1, 1, 1), True)
