@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from test_perception_markers import wheel_cloud
 
 from ropotter_core.data.schema import CS_SIZE, N_POINTS
@@ -134,3 +135,25 @@ def test_observation_is_in_the_revolution_start_orientation():
     right = ucd(rev.dense_points, rotate_z(lump, 0.3))
     assert right < 0.001  # voxel means of the lump, in place
     assert ucd(rev.dense_points, lump) > 5 * right and ucd(rev.dense_points, rotate_z(lump, angles[-2])) > 5 * right
+
+
+def test_ray_cache_matches_camera_frame_to_points():
+    from ropotter_core.perception.backproject import RayCache
+
+    rng = np.random.default_rng(11)
+    K = CameraIntrinsics(32, 24, 30.0, 31.0, 15.5, 11.7)
+    T = Pose.from_rotation(np.array([0.1, -0.3, 0.4]), Rotation.from_euler("xyz", [2.2, 0.1, 0.4])).matrix()
+    depth = rng.integers(0, 600, (24, 32)).astype(np.uint16)
+    depth[depth < 100] = 0
+    color = rng.integers(0, 255, (24, 32, 3)).astype(np.uint8)
+    f = CameraFrame("side", depth, 0.001, color, K, T, 0.0)
+    ref_p, ref_c = f.to_points()
+    cache = RayCache()
+    p, c, n = cache.points(f)
+    np.testing.assert_allclose(p, ref_p, atol=1e-12)
+    np.testing.assert_array_equal(c, ref_c)
+    assert n == len(ref_p)
+    p2, c2, n2 = cache.points(f, z_range=(0.0, 0.2))
+    sel = (ref_p[:, 2] > 0.0) & (ref_p[:, 2] < 0.2)
+    np.testing.assert_allclose(p2, ref_p[sel], atol=1e-12)
+    assert n2 == n and len(p2) < n

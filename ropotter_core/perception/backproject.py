@@ -29,15 +29,19 @@ class RayCache:
         if hit is not None and hit[0] == key:
             return hit[1]
         v, u = np.mgrid[0:h, 0:w]
-        pc = np.stack([(u.ravel() - K.cx) / K.fx, (v.ravel() - K.cy) / K.fy, np.ones(h * w)], axis=1)
-        rays = pc @ T[:3, :3].T
+        pc = np.stack([(u.ravel() - K.cx) / K.fx, (v.ravel() - K.cy) / K.fy, np.ones(h * w)], axis=0)
+        rays = np.ascontiguousarray(T[:3, :3] @ pc)  # (3, H*W): one contiguous row per axis
         if len(self._rays) >= self.max_cameras and frame.camera_id not in self._rays:
             self._rays.pop(next(iter(self._rays)))
         self._rays[frame.camera_id] = (key, rays)
         return rays
 
-    def points(self, frame: CameraFrame) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 3) points in W of the pixels with a depth return, and their (N, 3) uint8 colours."""
+    def points(
+        self, frame: CameraFrame, z_range: tuple[float, float] | None = None
+    ) -> tuple[np.ndarray, np.ndarray, int]:
+        """(N, 3) points in W of the pixels with a depth return, their (N, 3) uint8 colours and the
+        number of returns. With ``z_range`` only points with z_lo < z < z_hi (heights in W) are made:
+        the height is computed first, for every return, and x, y only for the points kept."""
         depth = np.asarray(frame.depth)
         if depth.ndim != 2:
             raise ValueError(f"frame depth must be (H, W), got shape {depth.shape}")
@@ -48,8 +52,17 @@ class RayCache:
             raise ValueError(f"frame T_W_C must be 4x4, got shape {np.shape(frame.T_W_C)}")
         flat = depth.ravel()
         idx = np.flatnonzero(flat)
-        z = flat[idx].astype(np.float64) * float(frame.depth_scale)
+        n_valid = len(idx)
+        d = flat[idx].astype(np.float64) * float(frame.depth_scale)
         rays = self.rays(frame)
-        T = np.asarray(frame.T_W_C, dtype=np.float64)
-        pts = rays[idx] * z[:, None] + T[:3, 3]
-        return pts, color.reshape(-1, 3)[idx]
+        o = np.asarray(frame.T_W_C, dtype=np.float64)[:3, 3]
+        zw = rays[2, idx] * d + o[2]
+        if z_range is not None:
+            keep = (zw > z_range[0]) & (zw < z_range[1])
+            if not keep.all():
+                idx, d, zw = idx[keep], d[keep], zw[keep]
+        pts = np.empty((len(idx), 3))
+        pts[:, 0] = rays[0, idx] * d + o[0]
+        pts[:, 1] = rays[1, idx] * d + o[1]
+        pts[:, 2] = zw
+        return pts, color.reshape(-1, 3)[idx], n_valid

@@ -94,9 +94,17 @@ class Perception:
         """One camera frame with the finger pose at the frame's time (None: no finger in view)."""
         if not isinstance(frame, CameraFrame):
             raise ValueError(f"frame must be a CameraFrame, got {type(frame).__name__}")
-        with np.errstate(invalid="ignore", over="ignore"):
-            points, colors = self._rays.points(frame)
-        return self.process_points(points, colors, frame.t, finger_pose, frame.camera_id, frame.index)
+        cfg = self.config
+        # only heights where a marker or clay can be: the splash pan, the wheel's rim band and the
+        # background never become points (the crop would drop them anyway)
+        z_range = (-cfg.markers.max_height, cfg.crop.max_height)
+        if not (np.all(np.isfinite(frame.T_W_C)) and np.isfinite(frame.depth_scale)):
+            # corrupt calibration: every point would be NaN; let the checks below refuse the frame
+            n = int(np.count_nonzero(frame.depth))
+            points, colors, n_valid = np.full((n, 3), np.nan), np.zeros((n, 3), np.uint8), n
+        else:
+            points, colors, n_valid = self._rays.points(frame, z_range)
+        return self._process(points, colors, frame.t, finger_pose, frame.camera_id, frame.index, n_valid)
 
     def process_points(
         self,
@@ -108,6 +116,18 @@ class Perception:
         index: int = 0,
     ) -> FrameResult:
         """The same on an already back-projected coloured cloud: (N, 3) points in W, (N, 3) uint8."""
+        return self._process(points, colors, t, finger_pose, camera_id, index, None)
+
+    def _process(
+        self,
+        points: np.ndarray,
+        colors: np.ndarray,
+        t: float,
+        finger_pose: Pose | None,
+        camera_id: str,
+        index: int,
+        n_valid: int | None,
+    ) -> FrameResult:
         if finger_pose is not None and not isinstance(finger_pose, Pose):
             raise ValueError(f"finger_pose must be a Pose or None, got {type(finger_pose).__name__}")
         points = np.asarray(points, dtype=np.float64)
@@ -115,6 +135,7 @@ class Perception:
         if points.ndim != 2 or points.shape[1] != 3 or colors.shape != points.shape:
             raise ValueError(f"points and colors must both be (N, 3), got {points.shape} and {colors.shape}")
         self.n_frames += 1
+        n_returns = len(points) if n_valid is None else n_valid
 
         def rejected(flag: str, n: int = 0) -> FrameResult:
             self.n_rejected += 1
@@ -124,11 +145,11 @@ class Perception:
         if not np.isfinite(t):
             return rejected("non_finite")
         if self.last_t is not None and t < self.last_t:
-            return rejected("out_of_order", len(points))
-        if len(points) == 0:
+            return rejected("out_of_order", n_returns)
+        if n_returns == 0:
             return rejected("empty")
         if not np.all(np.isfinite(points)):
-            return rejected("non_finite", len(points))
+            return rejected("non_finite", n_returns)
 
         cfg = self.config
         masks = marker_masks(points, colors, cfg.markers)
@@ -144,12 +165,12 @@ class Perception:
             self.n_rejected += 1
             self.merger.note_dropped()
             return FrameResult(
-                float(t), camera_id, index, None, (), detections, len(points), clay, False, est.flags
+                float(t), camera_id, index, None, (), detections, n_returns, clay, False, est.flags
             )
         rev = self.merger.add(rotate_z(clay, -est.angle), est.angle, float(t), camera_id, finger_pose)
         if rev is not None:
             self.last_observation = rev.observation
         return FrameResult(
-            float(t), camera_id, index, est.angle, est.markers, detections, len(points), clay, True,
+            float(t), camera_id, index, est.angle, est.markers, detections, n_returns, clay, True,
             est.flags, rev,
         )
