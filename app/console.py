@@ -321,6 +321,7 @@ class ViserConsole:
 
     def _apply_visibility(self, scene: Any) -> None:
         n, g = self.nodes, self.gui
+        self.service.want_raw = bool(g["show_raw"].value)
         want = {
             "cloud": g["show_cloud"].value and scene.points is not None,
             "raw": g["show_raw"].value and scene.raw_points is not None,

@@ -239,18 +239,28 @@ class CellService:
         self.viser_clients = 0
         self._cell: Any = None
         self._T_W_B: np.ndarray | None = None
+        self._loop: Any = None
+        self._backend: Any = None
+        self._browser: Any = None
+        self._perception: Any = None
+        self._estimator: Any = None
+        self._policy: Any = None
+        self._in_loop: queue.Queue = queue.Queue()  # commands run in the loop thread between ticks
+        self._last_obs: Any = None
+        self.want_raw = False  # the 3D view asks for raw frames (costly: off unless shown)
+        self._wheel_hist: list[tuple[float, float]] = []
         self._probe_all()
 
     # ----------------------------------------------------------------- composition
     _PIECES: dict[str, tuple[str, tuple[str, ...]]] = {
         "cell": ("ropotter_core.cell", ("Cell", "CellConfig")),
-        "robot": ("ropotter_core.robot", ("KinematicSimBackend",)),
+        "robot": ("ropotter_core.robot", ("FR3Kinematics", "KinematicSimBackend")),
         "control": ("ropotter_core.control", ("ControlLoop",)),
-        "teleop": ("ropotter_core.teleop", ("parse_browser_message",)),
-        "perception": ("ropotter_core.perception", ("Perception",)),
-        "estimator": ("ropotter_core.estimator", ("MeshEstimator",)),
+        "teleop": ("ropotter_core.teleop", ("BrowserInput", "parse_browser_message")),
+        "perception": ("ropotter_core.perception", ("Perception", "PerceptionConfig", "slab_points")),
+        "estimator": ("ropotter_core.estimator.estimator", ("MeshEstimator",)),
         "recorder": ("ropotter_core.data", ("Recorder",)),
-        "policy": ("ropotter_core.policy", ("load_policy",)),
+        "policy": ("ropotter_core.policy.inference", ("DiffusionPolicy",)),
     }
 
     def _probe_all(self) -> None:
@@ -270,19 +280,56 @@ class CellService:
 
     # ----------------------------------------------------------------- life cycle
     def start(self) -> None:
-        """Build the loop from the pieces present and start its thread (no-op for missing pieces)."""
+        """Build the loop from the pieces present and start its thread (what is missing stays reported)."""
         self.config.sessions_dir.mkdir(parents=True, exist_ok=True)
+        self._stop_evt.clear()
         if self._worker is None:
             self._worker = threading.Thread(target=self._work_loop, name="ropotter-worker", daemon=True)
             self._worker.start()
-        if not self.config.start_loop:
-            return
         for need in ("cell", "robot", "control"):
             if not self.available(need):
                 self._error(f"control loop not started: {need} unavailable ({self.components[need].detail})")
                 return
+        try:
+            self._build()
+        except Exception as e:  # a piece that fails to build is unavailable, with the reason
+            self._error(f"control loop not started: {type(e).__name__}: {e}")
+            self._mark("control", False, f"failed to start: {type(e).__name__}: {e}")
+            return
+        if self.config.start_loop:
+            self._loop.start()
+
+    def _build(self) -> None:
+        """Compose cell, robot backend, browser input and control loop (25 Hz, real-time clock)."""
+        P = self._pieces
+        cell_cfg = P["cell"]["CellConfig"]()
+        self._cell = P["cell"]["Cell"](cell_cfg)
+        self._cell.reset(mass_kg=self._mass)
+        finger = cell_cfg.finger
+        kin = P["robot"]["FR3Kinematics"](finger=finger)
+        if self.config.robot == "franky":
+            from ropotter_core.robot import FrankyBackend
+
+            backend = FrankyBackend(self.config.robot_host, kinematics=kin)
+        else:
+            backend = P["robot"]["KinematicSimBackend"](kin)
+        self._backend = backend
+        self._T_W_B = kin.T_W_B.matrix()
+        self._browser = P["teleop"]["BrowserInput"]() if self.available("teleop") else None
+        self._loop = P["control"]["ControlLoop"](
+            backend, cell=self._cell, input_source=self._browser, rate_hz=self.config.control_hz, clock="realtime"
+        )
+        self._loop.on_tick(self._on_tick)
+        if self.available("perception"):
+            self._perception = P["perception"]["Perception"](P["perception"]["PerceptionConfig"](finger=finger))
 
     def stop(self) -> None:
+        if self._loop is not None:
+            self._loop.stop()
+            try:
+                self._backend.stop()
+            except Exception as e:
+                self._error(f"backend stop: {e}")
         self._stop_evt.set()
         for th in (self._thread, self._worker):
             if th is not None and th.is_alive():
@@ -305,6 +352,148 @@ class CellService:
         with self._lock:
             if msg not in self._errors:
                 self._errors = (self._errors + [msg])[-20:]
+
+    # ----------------------------------------------------------------- the tick (loop thread)
+    def _on_tick(self, rec: Any) -> None:
+        """Runs in the control thread after every tick: copy a few numbers, queue the heavy work."""
+        while True:  # commands that must not race the cell step (clay reset) run here, between ticks
+            try:
+                self._in_loop.get_nowait()()
+            except queue.Empty:
+                break
+            except Exception as e:
+                self._error(f"loop command: {type(e).__name__}: {e}")
+        st = rec.state
+        ct = rec.cell
+        clay = None
+        wheel_angle = None
+        if ct is not None:
+            c = ct.clay
+            clay = ClayMeasures(
+                float(c.outer_diameter), float(c.height), float(c.wall_thickness), float(c.volume), bool(c.collapsed)
+            )
+            wheel_angle = float(ct.wheel_angle)
+        loop = self._snapshot.loop
+        if rec.index % 5 == 0:  # stats are a percentile over a window: every 5th tick is plenty
+            ls = self._loop.stats()
+            loop = LoopInfo(True, ls.rate_hz, ls.jitter_p99_ms, ls.overruns, ls.ticks)
+        rate = None
+        if wheel_angle is not None:
+            h = self._wheel_hist = (self._wheel_hist + [(rec.t_actual, wheel_angle)])[-26:]
+            if len(h) > 1 and h[-1][0] > h[0][0]:
+                rate = (h[-1][1] - h[0][1]) / (h[-1][0] - h[0][0]) / (2 * np.pi)
+        snap = Snapshot(
+            t=rec.t_actual,
+            wheel_angle=wheel_angle,
+            wheel_rate_hz=rate,
+            finger_position=st.finger_pose.position,
+            finger_quat_wxyz=st.finger_pose.quat_wxyz,
+            joint_q=st.q,
+            target_source=rec.source or None,
+            safety_reasons=tuple(rec.reasons),
+            clay=clay,
+            loop=loop,
+        )
+        for ev in rec.events:
+            self._submit(lambda ev=ev: self._handle_event(ev))
+        if ct is not None and ct.frames and self._perception is not None:
+            frames, pose = ct.frames, st.finger_pose
+            self._submit(lambda: self._perceive(frames, pose))
+        self._publish(snap)
+
+    def _submit(self, job: Callable[[], None]) -> None:
+        try:
+            self._work.put_nowait(job)
+        except queue.Full:  # the worker is behind: drop (and say so) rather than stall the loop
+            self._error("worker queue full: dropped perception work (observations will be late)")
+
+    def _handle_event(self, ev: Any) -> None:
+        """Teleop buttons (gamepad or page): recording keys; e-stop is latched by the loop itself."""
+        try:
+            if ev.kind == "start_recording":
+                self.start_recording(None, self.arbiter.operator)
+            elif ev.kind == "stop_recording":
+                self.stop_recording(self.arbiter.operator)
+            elif ev.kind == "discard_recording":
+                self.discard_recording(self.arbiter.operator)
+        except (NotAvailable, NotOperator, ValueError) as e:
+            self._error(f"{ev.kind}: {e}")
+
+    # ----------------------------------------------------------------- perception & co (worker thread)
+    def _perceive(self, frames: tuple, finger_pose: Any) -> None:
+        raw: list[tuple[np.ndarray, np.ndarray]] = []
+        for fr in frames:
+            res = self._perception.process(fr, finger_pose)
+            if self.want_raw:
+                raw.append(fr.to_points(stride=2))
+            obs = res.observation
+            if obs is not None:
+                self._on_observation(obs)
+        if raw:
+            pts = np.concatenate([p for p, _ in raw])
+            cols = np.concatenate([c for _, c in raw])
+            with self._lock:
+                self._scene = replace(
+                    self._scene, frames_version=self._scene.frames_version + 1, raw_points=pts, raw_colors=cols
+                )
+
+    def _on_observation(self, obs: Any) -> None:
+        cs = obs.cross_section
+        if cs is not None and obs.cross_section_mask is not None:
+            cs = cs[np.asarray(obs.cross_section_mask, bool)]
+        mesh = self._update_mesh(obs)
+        with self._lock:
+            self._observations += 1
+            sc = replace(self._scene, obs_version=self._scene.obs_version + 1, points=obs.points, cross_section=cs)
+            if mesh is not None:
+                sc = replace(sc, mesh_version=sc.mesh_version + 1, mesh_vertices=mesh[0], mesh_faces=mesh[1])
+            self._scene = sc
+            self._last_obs = obs
+        if self._rollout["active"]:
+            self._act(obs)
+        self._notify()
+
+    def _update_mesh(self, obs: Any) -> tuple[np.ndarray, np.ndarray] | None:
+        """RoPotter-Mesh: M0 from the first observation's section, then one step per observation."""
+        if not self.available("estimator") or obs.cross_section is None:
+            return None
+        slab = self._pieces["perception"]["slab_points"](obs.points)[0]
+        if self._estimator is None:
+            try:
+                self._estimator = self._pieces["estimator"]["MeshEstimator"](
+                    slab, finger=self._cell.config.finger, t=obs.t
+                )
+            except ValueError as e:  # too few points yet (e.g. the first turn): try the next one
+                self._error(f"mesh init: {e}")
+                return None
+            est = self._estimator.estimate
+        else:
+            est = self._estimator.step(slab, obs.finger_pose, obs.t)
+            if not est.ok:
+                self._error(f"mesh step: {', '.join(est.flags)}")
+        return est.vertices, est.faces
+
+    def _act(self, obs: Any) -> None:
+        """One policy call on a fresh observation; the chunk's due times are on the loop's clock."""
+        pol = self._policy
+        if pol is None:
+            return
+        pose = self._backend.state().finger_pose
+        try:
+            chunk = pol.act(obs, pose, self._loop.now)
+            self._loop.submit_chunk(chunk)
+        except ValueError as e:
+            self._error(f"policy: {e}")
+            self.stop_rollout(self.arbiter.operator)
+            return
+        pos = np.array([tg.pose.position for tg in chunk.targets])
+        quat = np.array([tg.pose.quat_wxyz for tg in chunk.targets])
+        with self._lock:
+            self._rollout["chunks"] += 1
+            self._rollout["ms"] = float(chunk.inference_ms)
+            self._scene = replace(
+                self._scene, chunk_version=self._scene.chunk_version + 1, chunk_positions=pos, chunk_quats=quat
+            )
 
     def on_update(self, fn: Callable[[], None]) -> None:
         """Register a cheap callback run after each published tick (e.g. to wake a telemetry task)."""
@@ -337,8 +526,8 @@ class CellService:
             return {
                 "t": s.t,
                 "seq": s.seq,
-                "estop": self._estop,
-                "estop_reason": self._estop_reason,
+                "estop": self.estopped,
+                "estop_reason": self._estop_reason_now(),
                 "task": self._task,
                 "mass_kg": self._mass,
                 "wheel_rate_hz": s.wheel_rate_hz,
@@ -386,8 +575,16 @@ class CellService:
 
     @property
     def estopped(self) -> bool:
+        """The latched e-stop: the safety layer's when a loop runs, else the console's own latch."""
+        if self._loop is not None:
+            return bool(self._loop.safety.estopped)
         with self._lock:
             return self._estop
+
+    def _estop_reason_now(self) -> str:
+        if self._loop is not None:
+            return str(self._loop.safety.estop_reason) if self._loop.safety.estopped else ""
+        return self._estop_reason
 
     @property
     def task(self) -> str:
@@ -437,10 +634,17 @@ class CellService:
         with self._lock:
             self._estop = True
             self._estop_reason = reason or "operator"
+            self._rollout["active"] = False
+        if self._loop is not None:
+            self._loop.estop(reason or "operator")  # stops the backend now, not at the next tick
         self._notify()
 
     def reset_estop(self, client: str | None = None) -> None:
         self.arbiter.check(client)
+        if self._loop is not None:
+            if self._browser is not None:
+                self._browser.disconnect()  # motion restarts only from fresh input
+            self._loop.reset_estop()
         with self._lock:
             self._estop = False
             self._estop_reason = ""
@@ -453,12 +657,19 @@ class CellService:
         if not self.available("teleop"):
             raise NotAvailable(f"browser teleop unavailable: {self.components['teleop'].detail}")
         msg = self._pieces["teleop"]["parse_browser_message"](message)
-        if self.estopped:
-            return {"accepted": False, "reason": "e-stop latched"}
-        return {"accepted": True, "seq": getattr(msg, "seq", None)}
+        if self._browser is None or self._loop is None:
+            raise NotAvailable("browser teleop unavailable: the control loop is not running")
+        ok, why = self._browser.submit(msg, self._loop.now)
+        if ok and self.estopped:
+            return {"accepted": False, "seq": msg.seq, "reason": "e-stop latched: the arm holds"}
+        if ok and self._rollout["active"]:
+            return {"accepted": False, "seq": msg.seq, "reason": "rollout running: the policy drives"}
+        return {"accepted": ok, "seq": msg.seq, "reason": why}
 
     def teleop_disconnected(self, client: str) -> None:
         """A browser went away mid-teleop: drop its input so the arm holds now, not after the dead-man."""
+        if self._browser is not None and self.arbiter.is_operator(client):
+            self._browser.disconnect()
 
     def reset_clay(self, mass_kg: float, task: str, client: str | None = None) -> None:
         self.arbiter.check(client)
@@ -468,8 +679,31 @@ class CellService:
             raise ValueError(f"mass_kg must be in (0.05, 1.0], got {mass_kg}")
         if not self.available("cell"):
             raise NotAvailable(f"cell unavailable: {self.components['cell'].detail}")
+        done = threading.Event()
+        err: list[Exception] = []
+
+        def job() -> None:  # in the loop thread, between ticks: never races cell.step
+            try:
+                self._cell.reset(mass_kg=float(mass_kg))
+            except Exception as e:
+                err.append(e)
+            finally:
+                done.set()
+
+        if self._loop is not None and self._loop.running:
+            self._in_loop.put(job)
+            if not done.wait(5.0):
+                raise NotAvailable("clay reset: the control loop did not run it within 5 s")
+        else:
+            job()
+        if err:
+            raise err[0]
+        if self._perception is not None:
+            self._submit(self._perception.reset)
         with self._lock:
             self._task, self._mass = task, float(mass_kg)
+            self._estimator = None
+            self._scene = replace(self._scene, points=None, cross_section=None, mesh_vertices=None, mesh_faces=None)
         self._notify()
 
     def start_recording(self, name: str | None = None, client: str | None = None) -> str:
@@ -510,12 +744,28 @@ class CellService:
         st = self._rollout_status()
         if not st["available"]:
             raise NotAvailable(f"rollout unavailable: {st['detail']}")
-        raise NotAvailable("rollout: policy present but not wired yet")
+        if self._loop is None:
+            raise NotAvailable("rollout unavailable: the control loop is not running")
+        if self.estopped:
+            raise ValueError("rollout refused: the e-stop is latched (reset it first)")
+        policy = self._pieces["policy"]["DiffusionPolicy"].from_checkpoint(path)
+        self._loop.set_input(None)  # the policy drives; teleop input is ignored until stop
+        with self._lock:
+            self._policy = policy
+            self._rollout.update(active=True, checkpoint=checkpoint, chunks=0, ms=None)
+        obs = getattr(self, "_last_obs", None)
+        if obs is not None:
+            self._submit(lambda: self._act(obs))
+        self._notify()
 
     def stop_rollout(self, client: str | None = None) -> None:
         self.arbiter.check(client)
         with self._lock:
             self._rollout["active"] = False
+            self._policy = None
+        if self._loop is not None:
+            self._loop.clear_chunk()
+            self._loop.set_input(self._browser)
         self._notify()
 
     # ----------------------------------------------------------------- sessions & checkpoints

@@ -89,27 +89,35 @@ window.addEventListener("blur", () => keys.clear());  // a lost focus releases e
 
 function axis(pos, neg) { return (keys.has(pos) ? 1 : 0) - (keys.has(neg) ? 1 : 0); }
 
-// Axes in the standard gamepad layout: [left x, left y, right x, right y] plus triggers [lt, rt] in 0..1.
-// Keyboard: W/S -> left y (finger +x/-x), A/D -> left x (finger +y/-y), R/F -> triggers (z up/down),
-// arrows -> right stick (tilt). Gamepad dead-man: hold LB (button 4). Keyboard dead-man: any motion key held.
+// Message format: ropotter_core.teleop.browser (axes lx, ly, rx, ry in [-1, 1] with y forward, lt, rt
+// in [0, 1]; lt = finger up, rt = finger down; buttons by name, sent once per press).
+// Keyboard: D/A -> lx (+x/-x), W/S -> ly (+y/-y), R -> up, F -> down, arrows -> tilt (rx, ry); the
+// dead-man is any motion key held. Gamepad (standard layout): sticks, triggers; hold LB (4) as the
+// dead-man; A start, B stop, X discard recording; Back/View (8) e-stop.
+const PAD_BUTTONS = { 0: "start_recording", 1: "stop_recording", 2: "discard_recording", 8: "estop" };
+let padPrev = [];
 function readInput() {
   const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()).filter((p) => p && p.connected) : [];
   if (pads.length) {
     const p = pads[0];
     $("gamepad-status").textContent = "gamepad: " + p.id.slice(0, 40);
     const b = (i) => (p.buttons[i] ? p.buttons[i].value : 0);
+    const clamp = (v) => Math.max(-1, Math.min(1, v || 0));
+    const pressed = p.buttons.map((x) => x.pressed);
+    const buttons = Object.entries(PAD_BUTTONS).filter(([i]) => pressed[i] && !padPrev[i]).map(([, name]) => name);
+    padPrev = pressed;
     return {
-      source: "gamepad",
-      axes: [p.axes[0] || 0, p.axes[1] || 0, p.axes[2] || 0, p.axes[3] || 0, b(6), b(7)],
-      buttons: p.buttons.map((x) => x.pressed),
+      axes: { lx: clamp(p.axes[0]), ly: clamp(-p.axes[1]), rx: clamp(p.axes[2]), ry: clamp(-p.axes[3]), lt: b(6), rt: b(7) },
+      buttons,
       deadman: b(4) > 0.5,
     };
   }
-  const lx = -axis("KeyD", "KeyA"), ly = -axis("KeyW", "KeyS");
-  const rx = axis("ArrowRight", "ArrowLeft"), ry = -axis("ArrowUp", "ArrowDown");
   return {
-    source: "keyboard",
-    axes: [lx, ly, rx, ry, keys.has("KeyF") ? 1 : 0, keys.has("KeyR") ? 1 : 0],
+    axes: {
+      lx: axis("KeyD", "KeyA"), ly: axis("KeyW", "KeyS"),
+      rx: axis("ArrowRight", "ArrowLeft"), ry: axis("ArrowUp", "ArrowDown"),
+      lt: keys.has("KeyR") ? 1 : 0, rt: keys.has("KeyF") ? 1 : 0,
+    },
     buttons: [],
     deadman: keys.size > 0,
   };
@@ -142,7 +150,7 @@ function sendTeleop() {
   $("deadman").textContent = inp.deadman ? "held" : "released";
   $("deadman").className = "pill " + (inp.deadman ? "ok" : "");
   // while released we still send (deadman false): the server holds the arm and knows we are alive
-  teleopWs.send(JSON.stringify({ type: "teleop", seq: seq++, t_client: Date.now() / 1000, ...inp }));
+  teleopWs.send(JSON.stringify({ type: "teleop", seq: seq++, client_t: Date.now() / 1000, ...inp }));
   state.sent += 1;
 }
 

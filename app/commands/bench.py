@@ -28,6 +28,8 @@ def run(args: argparse.Namespace) -> int:
     sub = argparse.ArgumentParser(prog=f"ropotter bench {args.name}")
     if hasattr(mod, "add_arguments"):
         mod.add_arguments(sub)
-    bargs = sub.parse_args(args.rest)
-    print_result(mod.run(bargs), args.json)
+    rest = list(args.rest)
+    as_json = args.json or "--json" in rest  # `ropotter bench NAME --json`: REMAINDER swallows the flag
+    bargs = sub.parse_args([a for a in rest if a != "--json"])
+    print_result(mod.run(bargs), as_json)
     return 0
