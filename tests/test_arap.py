@@ -68,7 +68,7 @@ def push_top(m0, depth=0.006):
 def test_energy_never_increases_across_iterations(m0, lam):
     arap = SmoothedArap2D(m0.vertices, m0.faces, lam=lam)
     fixed, pos = push_top(m0)
-    sol = arap.solve(fixed, pos, max_iter=40, tol=0.0 + 1e-300)
+    sol = arap.solve(fixed, pos, max_iter=40, tol=0.0)
     e = sol.energies
     assert len(e) > 10
     assert np.all(np.diff(e) <= 1e-12 * e[0])
@@ -83,7 +83,7 @@ def test_agrees_with_libigl_spokes_at_lambda_zero(m0):
     igl = pytest.importorskip("igl")
     V, F = m0.vertices, m0.faces
     fixed, pos = push_top(m0)
-    sol = SmoothedArap2D(V, F, lam=0.0).solve(fixed, pos, max_iter=50, tol=1e-300)
+    sol = SmoothedArap2D(V, F, lam=0.0).solve(fixed, pos, max_iter=50, tol=0.0)
     data = igl.ARAPData()
     data.energy = igl.ARAP_ENERGY_TYPE_SPOKES
     data.max_iter = 50

@@ -33,8 +33,11 @@ updated one colour at a time (multi-colour Gauss-Seidel: every update is an exac
 so the energy never increases). Global: with the rotations fixed, the positions solve L_ff x_f =
 b_f - L_fc x_c, where L is the cotangent Laplacian (weights 2 c_kj), f the free and c the constrained
 vertices; eliminating the constrained vertices leaves a symmetric positive definite system (the P1
-stiffness matrix with Dirichlet rows removed), factored once per constraint set with SuperLU and cached.
-Iteration stops when the relative energy decrease falls under ``tol`` or at ``max_iter``.
+stiffness matrix with Dirichlet rows removed). In reverse Cuthill-McKee order it is banded (about 40
+wide for M0), so a LAPACK banded Cholesky factors it in a fraction of a millisecond, once per constraint
+set, cached.
+Iteration stops when the relative energy decrease falls under ``tol`` (never, with tol = 0) or at
+``max_iter``.
 """
 
 from __future__ import annotations
@@ -44,9 +47,33 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import splu
+from scipy.linalg import cho_solve_banded, cholesky_banded
+from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+try:  # SciPy's compiled CSR mat-vec without the dispatch overhead of `A @ x` (~10 us a call here)
+    from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
+except ImportError:  # pragma: no cover - a SciPy without it falls back to the public operator
+    _csr_matvec = None
 
 _CACHE_SIZE = 8
+
+
+class _Csr:
+    """A complex CSR matrix with a lean product: the solver's inner loop is a few of these per iteration."""
+
+    def __init__(self, A: sp.spmatrix) -> None:
+        A = sp.csr_matrix(A, dtype=np.complex128)
+        A.sort_indices()
+        self.A = A
+        self.shape = A.shape
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        if _csr_matvec is None:
+            return self.A @ x
+        y = np.zeros(self.shape[0], dtype=np.complex128)
+        _csr_matvec(self.shape[0], self.shape[1], self.A.indptr, self.A.indices, self.A.data,
+                    np.ascontiguousarray(x, dtype=np.complex128), y)
+        return y
 
 
 @dataclass(frozen=True)
@@ -173,20 +200,35 @@ class SmoothedArap2D:
 
         rows = np.concatenate([i, j])
         cols = np.concatenate([np.arange(m), np.arange(m)])
-        self._A_abs = sp.csr_matrix((np.ones(2 * m), (rows, cols)), shape=(n, m))
-        self._B = sp.csr_matrix((np.concatenate([np.ones(m), -np.ones(m)]), (rows, cols)), shape=(n, m))
+        self._A_abs = _Csr(sp.csr_matrix((np.ones(2 * m), (rows, cols)), shape=(n, m)))
         w2 = 2.0 * self.weights
         off = sp.coo_matrix((np.concatenate([-w2, -w2]), (rows, np.concatenate([j, i]))), shape=(n, n))
         deg = np.bincount(rows, weights=np.concatenate([w2, w2]), minlength=n)
         self.laplacian = (off + sp.diags(deg)).tocsc()
+        self.laplacian_csr = self.laplacian.tocsr()
+        # reverse Cuthill-McKee once: the eliminated system stays banded, so a factorisation in natural
+        # order is several times cheaper than SuperLU's own minimum-degree ordering
+        self._rcm = reverse_cuthill_mckee(self.laplacian_csr, symmetric_mode=True).astype(np.int64)
+        lc = self.laplacian.tocoo()
+        low = lc.row >= lc.col
+        self._L_lower = (lc.row[low].astype(np.int64), lc.col[low].astype(np.int64), lc.data[low])
+        self._L_fast = _Csr(self.laplacian_csr)
 
         s = 2.0 * self.lam * (cell_area[i] + cell_area[j]) * np.maximum(self.weights, 0.0)
         self.smooth_pair_weights = s
         self._S = sp.coo_matrix((np.concatenate([s, s]), (rows, np.concatenate([j, i]))), shape=(n, n)).tocsr()
+        # global right-hand side b_i = sum_j c_ij (u_i + u_j) e_ij = u_i (M 1)_i + (M u)_i, M_ij = c_ij e_ij
+        we = self.weights * self._e0
+        self._M = sp.coo_matrix((np.concatenate([we, -we]), (rows, np.concatenate([j, i]))), shape=(n, n)).tocsr()
+        self._M1 = np.asarray(self._M.sum(axis=1)).ravel()
+        self._M_fast = _Csr(self._M)
+        self._K0 = 2.0 * float(self.weights @ (self._e0.real**2 + self._e0.imag**2))
+        self._S2 = 2.0 * float(s.sum())
         colour = greedy_colouring(n, i, j)
         self.colours = colour
         self._colour_sets = [np.flatnonzero(colour == c) for c in range(int(colour.max()) + 1)]
-        self._S_rows = [self._S[idx] for idx in self._colour_sets]
+        self._S_rows = [_Csr(self._S[idx]) for idx in self._colour_sets]
+        self._S_fast = _Csr(self._S)
         self._cache: OrderedDict[bytes, tuple] = OrderedDict()
         self.factorisations = 0
 
@@ -209,6 +251,13 @@ class SmoothedArap2D:
                 ok = a > 0
                 u[idx[ok]] = g[ok] / a[ok]
         return u
+
+    def _energy_fast(self, dz: np.ndarray, c: np.ndarray, u: np.ndarray) -> float:
+        """Eq. 2 expanded: sum 2 c (|dz|^2 + |e0|^2) - 2 Re(u^H c) + 2 sum s - Re(u^H S u)."""
+        e = self._K0 + 2.0 * float(self.weights @ (dz.real**2 + dz.imag**2)) - 2.0 * float(np.vdot(u, c).real)
+        if self.lam > 0.0:
+            e += self._S2 - float(np.vdot(u, self._S_fast @ u).real)
+        return max(e, 0.0)
 
     def _energy(self, z: np.ndarray, u: np.ndarray) -> float:
         dz = z[self._i] - z[self._j]
@@ -253,21 +302,30 @@ class SmoothedArap2D:
 
     # ----------------------------------------------------------------- global step
     def _factor(self, fixed: np.ndarray) -> tuple:
+        """Banded Cholesky factor of L_ff (free vertices in RCM order), cached per constraint set."""
         key = fixed.tobytes()
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        free = np.setdiff1d(np.arange(self.n), fixed, assume_unique=True)
-        L = self.laplacian
-        Lff = L[free][:, free].tocsc()
-        Lfc = L[free][:, fixed].tocsr()
+        is_fixed = np.zeros(self.n, dtype=bool)
+        is_fixed[fixed] = True
+        free = self._rcm[~is_fixed[self._rcm]]  # free vertices in bandwidth-reducing order
+        where = np.full(self.n, -1, dtype=np.int64)
+        where[free] = np.arange(free.size)
+        r, c, d = self._L_lower
+        keep = ~(is_fixed[r] | is_fixed[c])
+        pi, pj = where[r[keep]], where[c[keep]]
+        swap = pi < pj
+        pi, pj = np.where(swap, pj, pi), np.where(swap, pi, pj)
+        ab = np.zeros((int((pi - pj).max()) + 1, free.size))
+        ab[pi - pj, pj] = d[keep]
         try:
-            lu = splu(Lff, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-        except RuntimeError as e:  # a free part of the mesh attached to no constraint
-            raise ValueError(f"ARAP system is singular for this constraint set: {e}") from e
+            chol = cholesky_banded(ab, lower=True)
+        except np.linalg.LinAlgError as e:  # a free part of the mesh attached to no constraint
+            raise ValueError(f"ARAP system is not positive definite for this constraint set: {e}") from e
         self.factorisations += 1
-        entry = (lu, free, Lfc)
+        entry = (chol, free, self._M1[free])
         self._cache[key] = entry
         if len(self._cache) > _CACHE_SIZE:
             self._cache.popitem(last=False)
@@ -306,31 +364,33 @@ class SmoothedArap2D:
         z = self._z0.copy() if init is None else self._complex(init).copy()
         zc = pos[:, 0] + 1j * pos[:, 1]
         z[idx] = zc
-        lu, free, Lfc = self._factor(idx)
-        Lzc = Lfc @ zc
+        chol, free, M1f = self._factor(idx)
+        zfix = np.zeros(self.n, dtype=np.complex128)
+        zfix[idx] = zc
+        Lzc = (self._L_fast @ zfix)[free]
 
         u = None if init_angles is None else np.exp(1j * np.asarray(init_angles, dtype=float))
         if u is not None and u.shape != (self.n,):
             raise ValueError(f"init_angles must have shape ({self.n},)")
-        u = self._local(self._c(z), u, sweeps)
-        energies = [self._energy(z, u)]
+        i, j, A_abs, we0c = self._i, self._j, self._A_abs, self._we0c
+        dz = z[i] - z[j]
+        c = A_abs @ (dz * we0c)
+        u = self._local(c, u, sweeps)
+        energies = [self._energy_fast(dz, c, u)]
         converged = energies[0] <= 1e-300  # already at a rigid image of M0
-        if converged:
-            return ArapSolution(np.column_stack([z.real, z.imag]), np.angle(u), np.asarray(energies), 0, True)
         it = 0
-        i, j, e0 = self._i, self._j, self._e0
-        for it in range(1, max_iter + 1):  # noqa: B007 - it is reported
-            q = self.weights * (u[i] + u[j]) * e0
-            rhs = (self._B @ q)[free] - Lzc
-            sol = lu.solve(np.column_stack([rhs.real, rhs.imag]))
+        while not converged and it < max_iter:
+            it += 1
+            rhs = u[free] * M1f + (self._M_fast @ u)[free] - Lzc
+            sol = cho_solve_banded((chol, True), np.column_stack([rhs.real, rhs.imag]), check_finite=False)
             z[free] = sol[:, 0] + 1j * sol[:, 1]
-            u = self._local(self._c(z), u, sweeps)
-            e = self._energy(z, u)
+            dz = z[i] - z[j]
+            c = A_abs @ (dz * we0c)
+            u = self._local(c, u, sweeps)
+            e = self._energy_fast(dz, c, u)
+            prev = energies[-1]
             energies.append(e)
-            prev = energies[-2]
-            if prev - e <= tol * prev or e <= 1e-14 * energies[0]:
-                converged = True
-                break
+            converged = (tol > 0 and prev - e <= tol * prev) or e <= 1e-14 * energies[0]
         return ArapSolution(
             vertices=np.column_stack([z.real, z.imag]),
             angles=np.angle(u),
