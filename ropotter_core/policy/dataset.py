@@ -1,0 +1,135 @@
+"""Training samples from an episode store in the layout of ``ropotter_core.data.schema``.
+
+A sample is one fresh observation tick (``obs_fresh``): the clay representation and finger state of the
+``n_obs_steps`` most recent fresh ticks of that episode (the first repeated at the episode start) and the
+actions of the next ``horizon`` ticks (the last repeated at the episode end). Only fresh rows of the
+observation arrays are read, so a long dataset of 1,024-point clouds does not have to fit in memory.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ropotter_core.data import schema
+
+BASE_KEYS = ("state", "action", "obs_fresh")
+# encoder -> (points key, mask key or None)
+OBS_KEYS: dict[str, tuple[str, str | None]] = {
+    "dp3": ("point_cloud", None),
+    "2d": ("cross_section", "cross_section_mask"),
+    "mesh": ("mesh_vertices", "mesh_mask"),
+}
+
+
+@dataclass(frozen=True)
+class PolicySamples:
+    """In-memory samples, unnormalised, SI units.
+
+    points (M, N, d) and mask (M, N) | None at the M fresh rows; state (M, 9) at the fresh rows;
+    obs_index (S, To) rows of ``points``/``state`` for each sample; actions (S, H, 9).
+    """
+
+    encoder: str
+    points: np.ndarray
+    mask: np.ndarray | None
+    state: np.ndarray
+    obs_index: np.ndarray
+    actions: np.ndarray
+    n_episodes: int
+    dataset_hash: str
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+
+def _open(path: str | Path):
+    import zarr
+
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"dataset {p} does not exist")
+    try:
+        return zarr.open_group(str(p), mode="r")
+    except Exception as e:  # zarr raises several types for a non-store path
+        raise ValueError(f"dataset {p} is not a zarr store: {e}") from None
+
+
+def load_samples(
+    path: str | Path, encoder: str, horizon: int = schema.ACTION_HORIZON, n_obs_steps: int = 1
+) -> PolicySamples:
+    """Read and validate the store at ``path`` for ``encoder``; a missing key or bad shape -> ValueError."""
+    if encoder not in OBS_KEYS:
+        raise ValueError(f"unknown encoder {encoder!r}; choose one of {', '.join(OBS_KEYS)}")
+    root = _open(path)
+    version = root.attrs.get("schema_version", schema.SCHEMA_VERSION)
+    if version != schema.SCHEMA_VERSION:
+        raise ValueError(
+            f"dataset {path} has schema version {version}, this build reads {schema.SCHEMA_VERSION}"
+        )
+    pts_key, mask_key = OBS_KEYS[encoder]
+    needed = [f"data/{k}" for k in (*BASE_KEYS, pts_key, *([mask_key] if mask_key else []))] + [
+        "meta/episode_ends"
+    ]
+    missing = [k for k in needed if k not in root]
+    if missing:
+        raise ValueError(f"dataset {path} is missing keys {missing} needed by the {encoder!r} encoder")
+
+    data = root["data"]
+    ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
+    n_rows = data["action"].shape[0]
+    for k in needed[:-1]:
+        name = k.split("/", 1)[1]
+        want_shape, _ = schema.TICK_KEYS[name]
+        arr = data[name]
+        if arr.shape != (n_rows, *want_shape):
+            raise ValueError(f"dataset {path}: {k} has shape {arr.shape}, expected {(n_rows, *want_shape)}")
+    if ends.ndim != 1 or ends.size == 0 or np.any(np.diff(ends) <= 0) or ends[0] <= 0 or ends[-1] != n_rows:
+        raise ValueError(
+            f"dataset {path}: meta/episode_ends must increase strictly and end at {n_rows}, got {ends[:5]}..."
+        )
+
+    state_all = np.asarray(data["state"][:], dtype=np.float32)
+    action_all = np.asarray(data["action"][:], dtype=np.float32)
+    fresh = np.asarray(data["obs_fresh"][:], dtype=bool)
+    rows = np.flatnonzero(fresh)
+    if rows.size == 0:
+        raise ValueError(f"dataset {path} has no fresh observation ticks (obs_fresh is all False)")
+    points = np.asarray(data[pts_key].oindex[rows], dtype=np.float32)
+    mask = np.asarray(data[mask_key].oindex[rows], dtype=bool) if mask_key else None
+    for name, a in (("state", state_all), ("action", action_all)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"dataset {path}: data/{name} contains non-finite values")
+    valid_pts = points if mask is None else points[mask]
+    if not np.all(np.isfinite(valid_pts)):
+        raise ValueError(f"dataset {path}: data/{pts_key} contains non-finite values at fresh ticks")
+    if mask is not None:
+        points = np.where(mask[..., None], points, 0.0).astype(np.float32)  # padding may be anything
+
+    starts = np.concatenate([[0], ends[:-1]])
+    episode = np.searchsorted(ends, rows, side="right")
+    obs_index = np.empty((rows.size, n_obs_steps), dtype=np.int64)
+    actions = np.empty((rows.size, horizon, action_all.shape[1]), dtype=np.float32)
+    for j, (r, e) in enumerate(zip(rows, episode, strict=True)):
+        first_fresh_of_ep = np.searchsorted(rows, starts[e])
+        hist = np.arange(j - n_obs_steps + 1, j + 1)
+        obs_index[j] = np.maximum(hist, first_fresh_of_ep)
+        act_rows = np.minimum(np.arange(r, r + horizon), ends[e] - 1)
+        actions[j] = action_all[act_rows]
+
+    h = hashlib.sha256()
+    for a in (ends, fresh, state_all, action_all, points, *([mask] if mask is not None else [])):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return PolicySamples(
+        encoder=encoder,
+        points=points,
+        mask=mask,
+        state=state_all[rows],
+        obs_index=obs_index,
+        actions=actions,
+        n_episodes=int(ends.size),
+        dataset_hash=h.hexdigest(),
+    )

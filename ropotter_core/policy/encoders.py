@@ -1,0 +1,67 @@
+"""Observation encoders: the clay representation and the finger pose, each to a 64-d feature.
+
+- ``dp3``: DP3's point encoder for the 1,024-point cloud (Ze et al. 2024): a shared per-point MLP
+  3->64->128->256 (LayerNorm + ReLU each), max-pool over points, Linear 256->64 + LayerNorm. No colour.
+- ``2d`` (RoPotter-2D): the same network on (x, z) cross-section points, with a masked max-pool because
+  the cross-section is padded to a fixed size.
+- ``mesh`` (RoPotter-Mesh): the paper uses the 2D variant for the recovered mesh too, so this is the
+  same architecture on the mesh's (x, z) vertices and their mask, with its own weights.
+The pose MLP maps position + 6D rotation (9) to 64; features are concatenated for conditioning.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+ENCODERS = ("dp3", "2d", "mesh")
+
+
+class PointEncoder(nn.Module):
+    """DP3 PointNet: per-point MLP, (masked) max-pool, projection. Input (B, N, in_dim), mask (B, N)."""
+
+    def __init__(self, in_dim: int = 3, out_dim: int = 64, hidden: tuple[int, ...] = (64, 128, 256)):
+        super().__init__()
+        layers: list[nn.Module] = []
+        d = in_dim
+        for h in hidden:
+            layers += [nn.Linear(d, h), nn.LayerNorm(h), nn.ReLU()]
+            d = h
+        self.mlp = nn.Sequential(*layers)
+        self.proj = nn.Sequential(nn.Linear(d, out_dim), nn.LayerNorm(out_dim))
+        self.in_dim = in_dim
+        self.out_dim = out_dim
+
+    def forward(self, points: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        if points.ndim != 3 or points.shape[-1] != self.in_dim:
+            raise ValueError(f"points must have shape (B, N, {self.in_dim}), got {tuple(points.shape)}")
+        f = self.mlp(points)
+        if mask is None:
+            pooled = f.max(dim=1).values
+        else:
+            m = mask.to(torch.bool).unsqueeze(-1)
+            pooled = f.masked_fill(~m, float("-inf")).max(dim=1).values
+            # an all-masked sample (no clay seen yet) pools to zeros instead of -inf
+            pooled = torch.where(m.any(dim=1), pooled, torch.zeros_like(pooled))
+        return self.proj(pooled)
+
+
+class PoseMLP(nn.Module):
+    """Finger pose (position + 6D rotation, 9) -> 64-d feature."""
+
+    def __init__(self, in_dim: int = 9, out_dim: int = 64, hidden: int = 64):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
+        self.out_dim = out_dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+def make_point_encoder(name: str, out_dim: int = 64) -> PointEncoder:
+    """The clay encoder for ``name`` in ENCODERS."""
+    if name == "dp3":
+        return PointEncoder(3, out_dim)
+    if name in ("2d", "mesh"):
+        return PointEncoder(2, out_dim)
+    raise ValueError(f"unknown encoder {name!r}; choose one of {', '.join(ENCODERS)}")

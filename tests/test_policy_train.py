@@ -1,0 +1,200 @@
+"""Training, checkpoints and inference on a tiny SYNTHETIC store (never real demonstrations)."""
+
+import numpy as np
+import pytest
+import torch
+
+from ropotter_core.data import schema
+from ropotter_core.policy.checkpoint import load_checkpoint, save_checkpoint
+from ropotter_core.policy.dataset import load_samples
+from ropotter_core.policy.inference import DiffusionPolicy, NonFiniteActionError
+from ropotter_core.policy.model import PolicyConfig
+from ropotter_core.policy.synthetic import write_synthetic_dataset
+from ropotter_core.policy.train import LATEST, LOSS_PNG, POLICY, TrainConfig, train
+from ropotter_core.types import Observation, Policy, Pose
+
+TINY = dict(down_dims=(16, 32))
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("data") / "syn.zarr", n_episodes=4, ticks_per_episode=64
+    )
+
+
+@pytest.fixture(scope="module")
+def trained(store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    res = train(
+        store,
+        "2d",
+        out,
+        PolicyConfig(encoder="2d", **TINY),
+        TrainConfig(batch_size=16, steps=120, lr=1e-3, warmup_steps=10, checkpoint_every=50),
+        progress=False,
+    )
+    return res, out
+
+
+def _obs(store, row=0):
+    import zarr
+
+    d = zarr.open_group(str(store), mode="r")["data"]
+    return Observation(
+        points=d["point_cloud"][row],
+        t=float(d["t"][row]),
+        cross_section=d["cross_section"][row],
+        cross_section_mask=d["cross_section_mask"][row],
+        mesh_vertices=d["mesh_vertices"][row][d["mesh_mask"][row]],
+    )
+
+
+def test_tiny_training_lowers_the_loss(trained):
+    res, out = trained
+    assert res.steps == 120
+    # fixed samples, fixed noise, evenly spread steps: the same measurement before and after
+    assert res.eval_loss_end < 0.5 * res.eval_loss_start, (res.eval_loss_start, res.eval_loss_end)
+    assert np.mean(res.losses[-20:]) < np.mean(res.losses[:20])
+    for name in (LATEST, POLICY, LOSS_PNG, "train_summary.json"):
+        assert (out / name).is_file()
+
+
+def test_checkpoint_holds_what_a_run_needs(trained, store):
+    _, out = trained
+    ck = load_checkpoint(out / LATEST, encoder="2d")
+    assert ck["schema_version"] == schema.SCHEMA_VERSION and ck["encoder"] == "2d"
+    assert ck["dataset_hash"] == load_samples(store, "2d").dataset_hash
+    for k in ("config", "normalizers", "weights", "ema_weights", "optimizer", "lr_scheduler", "ema_state"):
+        assert ck[k] is not None
+    assert ck["config"]["down_dims"] == [16, 32]
+
+
+def test_policy_act_returns_a_timed_chunk(trained, store):
+    _, out = trained
+    pol = DiffusionPolicy.from_checkpoint(out / POLICY, encoder="2d", seed=0)
+    assert isinstance(pol, Policy)
+    obs = _obs(store)
+    chunk = pol.act(obs, Pose(np.array([0.05, 0.0, 0.03])), t=10.0)
+    assert len(chunk.targets) == 8
+    np.testing.assert_allclose(chunk.due_times, 10.0 + np.arange(8) / schema.CONTROL_HZ)
+    assert all(p.source == "policy" for p in chunk.targets)
+    assert chunk.planned_from_t == obs.t and chunk.inference_ms > 0
+    # actions stay inside the demonstrated range (clipped samples, min/max normaliser)
+    pos = np.array([p.pose.position for p in chunk.targets])
+    lo, hi = pol.core.normalizers.action.lo[:3], pol.core.normalizers.action.hi[:3]
+    assert np.all(pos >= lo - 1e-6) and np.all(pos <= hi + 1e-6)
+
+
+def test_save_and_load_give_identical_outputs(trained, store, tmp_path):
+    res, out = trained
+    ck = load_checkpoint(out / POLICY)
+    save_checkpoint(
+        tmp_path / "copy.pt",
+        {k: v for k, v in ck.items() if k not in ("format", "format_version", "schema_version")},
+    )
+    a = DiffusionPolicy.from_checkpoint(out / POLICY, seed=3)
+    b = DiffusionPolicy.from_checkpoint(tmp_path / "copy.pt", seed=3, trace=False)  # eager vs traced too
+    obs, pose = _obs(store, 8), Pose(np.array([0.05, 0.0, 0.03]))
+    ca, cb = a.act(obs, pose, 1.0), b.act(obs, pose, 1.0)
+    for ta, tb in zip(ca.targets, cb.targets, strict=True):
+        np.testing.assert_allclose(ta.pose.position, tb.pose.position, atol=1e-6)
+        np.testing.assert_allclose(ta.pose.quat_wxyz, tb.pose.quat_wxyz, atol=1e-6)
+
+
+def test_bad_observations_raise_and_change_nothing(trained, store):
+    _, out = trained
+    pol = DiffusionPolicy.from_checkpoint(out / POLICY, seed=0)
+    obs = _obs(store)
+    pose = Pose(np.array([0.05, 0.0, 0.03]))
+    pol.act(obs, pose, 0.0)
+    before = list(pol._history)
+    cs = obs.cross_section.copy()
+    cs[3, 1] = np.nan
+    bad = Observation(points=obs.points, t=5.0, cross_section=cs, cross_section_mask=obs.cross_section_mask)
+    with pytest.raises(ValueError, match="cross_section contains NaN"):
+        pol.act(bad, pose, 5.0)
+    after = list(pol._history)
+    assert len(after) == len(before) and all(a is b for a, b in zip(after, before, strict=True))
+    with pytest.raises(ValueError, match="cross_section is missing"):
+        pol.act(Observation(points=obs.points, t=6.0), pose, 6.0)
+    with pytest.raises(ValueError, match="shape"):
+        pol.act(Observation(points=obs.points, t=6.0, cross_section=np.zeros((10, 3))), pose, 6.0)
+
+
+def test_a_nan_action_never_leaves_the_policy(trained, store):
+    _, out = trained
+    pol = DiffusionPolicy.from_checkpoint(out / POLICY, seed=0, trace=False)
+    with torch.no_grad():
+        pol.core.net.unet.final[1].bias.fill_(float("nan"))
+    with pytest.raises(NonFiniteActionError):
+        pol.act(_obs(store), Pose(np.array([0.05, 0.0, 0.03])), 0.0)
+
+
+def test_checkpoint_for_another_encoder_or_schema_is_refused(trained, tmp_path):
+    _, out = trained
+    with pytest.raises(ValueError, match="for the '2d' encoder, expected 'dp3'"):
+        DiffusionPolicy.from_checkpoint(out / POLICY, encoder="dp3")
+    ck = load_checkpoint(out / POLICY)
+    ck["schema_version"] = schema.SCHEMA_VERSION + 1
+    torch.save(ck, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="schema version"):
+        load_checkpoint(tmp_path / "old.pt")
+    torch.save({"state_dict": {}}, tmp_path / "foreign.pt")
+    with pytest.raises(ValueError, match="not a RoPotter policy checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="could not be read"):
+        load_checkpoint(tmp_path / "junk.pt")
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_resume_continues_and_refuses_other_data(trained, store, tmp_path):
+    res, out = trained
+    more = train(
+        store,
+        "2d",
+        out,
+        train_cfg=TrainConfig(batch_size=16, steps=130, lr=1e-3, warmup_steps=10),
+        resume=True,
+        progress=False,
+    )
+    assert more.steps == 130 and len(more.losses) == 130
+    assert more.losses[:120] == pytest.approx(res.losses)
+    other = write_synthetic_dataset(tmp_path / "other.zarr", n_episodes=2, ticks_per_episode=32, seed=5)
+    with pytest.raises(ValueError, match="hash differs"):
+        train(other, "2d", out, train_cfg=TrainConfig(steps=140), resume=True, progress=False)
+    with pytest.raises(ValueError, match="expected 'dp3'"):
+        train(store, "dp3", out, train_cfg=TrainConfig(steps=140), resume=True, progress=False)
+
+
+def test_dataset_missing_keys_or_wrong_schema_is_a_clear_error(tmp_path):
+    p = write_synthetic_dataset(
+        tmp_path / "nomesh.zarr", n_episodes=1, ticks_per_episode=16, omit_keys=("mesh_mask",)
+    )
+    assert len(load_samples(p, "2d")) == 2  # what it has is fine
+    with pytest.raises(ValueError, match=r"missing keys \['data/mesh_mask'\] needed by the 'mesh' encoder"):
+        load_samples(p, "mesh")
+    import zarr
+
+    zarr.open_group(str(p), mode="r+").attrs["schema_version"] = 99
+    with pytest.raises(ValueError, match="schema version 99"):
+        load_samples(p, "2d")
+    with pytest.raises(FileNotFoundError):
+        load_samples(tmp_path / "nothing.zarr", "2d")
+
+
+def test_samples_follow_the_schema_alignment(tmp_path):
+    p = write_synthetic_dataset(tmp_path / "s.zarr", n_episodes=2, ticks_per_episode=20, obs_every=8)
+    s = load_samples(p, "dp3", horizon=8, n_obs_steps=2)
+    import zarr
+
+    d = zarr.open_group(str(p), mode="r")["data"]
+    assert len(s) == 6  # fresh at ticks 0, 8, 16 of each episode
+    np.testing.assert_array_equal(s.actions[1], d["action"][8:16])
+    np.testing.assert_array_equal(s.actions[2, :4], d["action"][16:20])
+    np.testing.assert_array_equal(s.actions[2, 4:], np.repeat(d["action"][19:20], 4, axis=0))  # episode end
+    np.testing.assert_array_equal(
+        s.obs_index[:4], [[0, 0], [0, 1], [1, 2], [3, 3]]
+    )  # no history across episodes
