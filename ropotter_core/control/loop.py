@@ -2,8 +2,8 @@
 
 Timestamps are truthful. Every tick has a scheduled time (``t0 + k / rate``) and the time it really
 started; ``dt`` is the real time since the previous tick, and that is what the backend and the cell are
-advanced by. A tick that starts more than half a period late is an overrun; if whole periods were
-missed the schedule skips ahead (no burst of catch-up ticks) and the skipped slots are counted. A late
+advanced by. A tick that starts more than half a period late, or after whole slots were missed, is an
+overrun; missed slots are skipped (no burst of catch-up ticks) and counted. A late
 tick is never stamped with its scheduled time.
 
 Two clocks: ``RealtimeClock`` sleeps to the next slot (``start()`` runs the loop in a thread) and
@@ -86,6 +86,7 @@ class TickRecord:
     estopped: bool = False
     events: tuple = ()  # TeleopEvents gathered this tick
     source: str = ""
+    missed_slots: int = 0  # schedule slots skipped right before this tick (a stall)
 
 
 @dataclass(frozen=True)
@@ -233,13 +234,13 @@ class ControlLoop:
         # (a stall), skip ahead to the latest and count what was skipped
         slot = self._next_slot
         passed = math.floor((t - self._t0) / self.period + 1e-9)
-        if passed > slot:
-            self._skipped += passed - slot
-            slot = passed
+        missed = max(0, passed - slot)
+        self._skipped += missed
+        slot += missed
         t_sched = self._t0 + slot * self.period
         self._next_slot = slot + 1
         lateness = max(0.0, t - t_sched)
-        overrun = lateness > 0.5 * self.period
+        overrun = missed > 0 or lateness > 0.5 * self.period
         if overrun:
             self._overruns += 1
         dt = 0.0 if self._last_actual is None else t - self._last_actual
@@ -294,7 +295,7 @@ class ControlLoop:
         rec = TickRecord(
             index=self._index, t_scheduled=t_sched, t_actual=t, dt=dt, state=state, target=target,
             command=command, reasons=tuple(notes) + dec.reasons, cell=cell_tick, overrun=overrun,
-            held=dec.held, estopped=dec.estopped, events=tuple(events), source=source,
+            held=dec.held, estopped=dec.estopped, events=tuple(events), source=source, missed_slots=missed,
         )
         self._index += 1
         self.last_record = rec
