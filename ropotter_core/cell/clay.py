@@ -73,8 +73,8 @@ class ClayConfig:
     max_height: float = 0.16  # tallest clay the model holds
     lift_max: float = 0.9  # phi_max: fraction of displaced clay that rises at a vanishing wall
     lift_thickness: float = 0.008  # t_ref: wall thickness at which phi = phi_max / 2
-    slump_slenderness: float = 18.0  # lambda: wall height above a slice over its thickness before it buckles
-    slump_min_thickness: float = 0.001  # t_min
+    slump_slenderness: float = 30.0  # lambda: wall height above a slice over its thickness before it buckles
+    slump_min_thickness: float = 0.0015  # t_min
     substep: float = 0.0005  # finger motion per internal sub-step
     cut_margin: float = 2e-6  # the sweep is grown by this much (m) to absorb the extremum search's error
 
@@ -508,7 +508,25 @@ class ClayModel:
             changed = True
         if changed:
             self.version += 1
+            self._settle_corners()
             self._check_slump()
+
+    def _settle_corners(self, margin: float = 0.001) -> None:
+        """A ring pushed off the ring below it sheds clay from its base into the corner under it."""
+        n = self.n_used()
+        if n < 2:
+            return
+        for _ in range(3):
+            lo, hi = self.lo[:n], self.hi[:n]
+            r_in_up = np.sqrt(lo[1:])
+            need = (r_in_up + np.minimum(margin, 0.5 * (np.sqrt(hi[1:]) - r_in_up))) ** 2 - hi[:-1]
+            bad = np.flatnonzero(need > 0)
+            if len(bad) == 0:
+                return
+            avail = np.maximum(hi[1:][bad] - np.maximum(lo[1:][bad], hi[:-1][bad] + need[bad]), 0.0)
+            take = np.minimum(need[bad], 0.5 * avail)
+            self.hi[bad] += take
+            self.hi[bad + 1] -= take
 
     def _carve(self, k0: int, k1: int) -> bool:
         """One cut-and-deposit pass over slices [k0, k1). Returns whether any clay was inside the finger."""
@@ -571,7 +589,8 @@ class ClayModel:
         return np.clip(new_src, 0, max(m - 1, 0))
 
     def _column_tops(self, n_used: int) -> np.ndarray:
-        lo, hi = self.lo[: n_used + 1], self.hi[: n_used + 1]
+        lo = np.append(self.lo[:n_used], 0.0)
+        hi = np.append(self.hi[:n_used], 0.0)
         conn = (np.minimum(hi[:-1], hi[1:]) > np.maximum(lo[:-1], lo[1:])) & (hi[1:] > lo[1:])
         stop = np.where(conn, n_used, np.arange(n_used))
         return np.minimum.accumulate(stop[::-1])[::-1]
@@ -665,6 +684,17 @@ class ClayModel:
         thin = (lo > 0) & (above > 0.005) & ((t * c.slump_slenderness < above) | (t < c.slump_min_thickness))
         # the ring above slice k does not overlap it: an overhang with nothing under it
         unsupported = np.concatenate([tops[:-1] == np.arange(n - 1), [False]])
+        # a short loose piece at the top (under 5 mm) just drops back onto the ring below it
+        loose = np.flatnonzero(unsupported & (above < 0.005) | unsupported & (tops - np.arange(n) < 10))
+        if len(loose):
+            for k in loose:
+                mid = 0.5 * (lo[k] + hi[k])
+                for j in range(k + 1, int(tops[k + 1]) + 1):
+                    L = hi[j] - lo[j]
+                    lo[j] = max(mid - L / 2, 0.0)
+                    hi[j] = lo[j] + L
+            tops = self._column_tops(n)
+            unsupported = np.concatenate([tops[:-1] == np.arange(n - 1), [False]])
         fail = np.flatnonzero(thin | unsupported)
         if len(fail) == 0:
             return
@@ -672,7 +702,7 @@ class ClayModel:
         V = float(np.sum(hi[k + 1 : n] - lo[k + 1 : n]))
         width = max(3.0 * V / max(n - k - 1, 1), hi[k] - lo[k])
         mid = 0.5 * (lo[k] + hi[k])
-        r0 = max(mid - width / 2, 0.0)
+        r0 = min(max(mid - width / 2, 0.0), max(self.wheel_radius**2 - width, 0.0))
         self.lo[k + 1 : n] = 0.0
         self.hi[k + 1 : n] = 0.0
         j = k + 1
