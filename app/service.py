@@ -238,6 +238,7 @@ class CellService:
         self.watchers = 0  # telemetry websockets
         self.viser_clients = 0
         self._cell: Any = None
+        self._finger: Any = None
         self._T_W_B: np.ndarray | None = None
         self._loop: Any = None
         self._backend: Any = None
@@ -286,7 +287,7 @@ class CellService:
         if self._worker is None:
             self._worker = threading.Thread(target=self._work_loop, name="ropotter-worker", daemon=True)
             self._worker.start()
-        for need in ("cell", "robot", "control"):
+        for need in ("robot", "control"):  # without a cell the arm still runs (clay shown unavailable)
             if not self.available(need):
                 self._error(f"control loop not started: {need} unavailable ({self.components[need].detail})")
                 return
@@ -302,11 +303,15 @@ class CellService:
     def _build(self) -> None:
         """Compose cell, robot backend, browser input and control loop (25 Hz, real-time clock)."""
         P = self._pieces
-        cell_cfg = P["cell"]["CellConfig"]()
-        self._cell = P["cell"]["Cell"](cell_cfg)
-        self._cell.reset(mass_kg=self._mass)
-        finger = cell_cfg.finger
+        finger = None
+        if self.available("cell"):
+            cell_cfg = P["cell"]["CellConfig"]()
+            self._cell = P["cell"]["Cell"](cell_cfg)
+            self._cell.reset(mass_kg=self._mass)
+            finger = cell_cfg.finger
         kin = P["robot"]["FR3Kinematics"](finger=finger)
+        finger = kin.finger
+        self._finger = finger
         if self.config.robot == "franky":
             from ropotter_core.robot import FrankyBackend
 
@@ -460,9 +465,7 @@ class CellService:
         slab = self._pieces["perception"]["slab_points"](obs.points)[0]
         if self._estimator is None:
             try:
-                self._estimator = self._pieces["estimator"]["MeshEstimator"](
-                    slab, finger=self._cell.config.finger, t=obs.t
-                )
+                self._estimator = self._pieces["estimator"]["MeshEstimator"](slab, finger=self._finger, t=obs.t)
             except ValueError as e:  # too few points yet (e.g. the first turn): try the next one
                 self._error(f"mesh init: {e}")
                 return None
@@ -607,8 +610,7 @@ class CellService:
 
     def finger_geometry(self) -> Any:
         """The finger the cell simulates (None until a cell is built)."""
-        cell = getattr(self, "_cell", None)
-        return None if cell is None else cell.config.finger
+        return self._finger
 
     def wheel_geometry(self) -> tuple[float, dict[str, tuple[np.ndarray, tuple[int, int, int]]]] | None:
         """(wheel radius, {marker: (position at wheel angle 0, rgb)}) from the cell's wheel, if any."""
@@ -677,7 +679,7 @@ class CellService:
             raise ValueError(f"task must be one of {sorted(TASKS)}, got {task!r}")
         if not (0.05 < mass_kg <= 1.0):
             raise ValueError(f"mass_kg must be in (0.05, 1.0], got {mass_kg}")
-        if not self.available("cell"):
+        if self._cell is None:
             raise NotAvailable(f"cell unavailable: {self.components['cell'].detail}")
         done = threading.Event()
         err: list[Exception] = []

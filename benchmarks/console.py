@@ -1,0 +1,239 @@
+"""`ropotter bench console`: does the 25 Hz control loop keep its rate while people watch?
+
+One run, one cell service, the console server up (FastAPI + viser) all along:
+ - reference: the loop with 0 clients connected, for `--seconds`;
+ - loaded: the same loop while `--watchers` telemetry websockets, as many viser websocket clients
+   (the full 3D scene stream a browser tab receives) and 1 operator (teleop at 25 Hz with the dead-man
+   held, plus pings) are connected from a separate process, as browsers would be.
+Jitter is p99 |dt - period| of the loop's real tick starts; the ratio is loaded / reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seconds", type=float, default=10.0, help="seconds per phase (reference, loaded)")
+    p.add_argument("--watchers", type=int, default=5, help="watching clients (telemetry + viser websockets each)")
+    p.add_argument("--no-operator", action="store_true", help="leave out the teleoperating client")
+
+
+def _jitter(ts: list[float], period: float) -> dict:
+    t = np.asarray(ts, dtype=float)
+    if len(t) < 3:
+        return {"ticks": len(t), "jitter_p99_ms": float("nan"), "rate_hz": 0.0}
+    dt = np.diff(t)
+    return {
+        "ticks": len(t),
+        "jitter_p99_ms": float(np.percentile(np.abs(dt - period), 99) * 1e3),
+        "jitter_max_ms": float(np.abs(dt - period).max() * 1e3),
+        "rate_hz": float((len(t) - 1) / (t[-1] - t[0])),
+    }
+
+
+def _clients_main(base: str, vport: int, watchers: int, operator: bool, seconds: float, out) -> None:
+    """Child process: connect the clients, count what arrives for `seconds`, report counts."""
+    import asyncio
+
+    import viser
+    import websockets
+
+    counts = {"telemetry": [0] * watchers, "viser": [0] * watchers, "acks": 0, "teleop_errors": 0, "rtt_ms": []}
+    ready = asyncio.Event()
+    started = {"n": 0}
+    need = 2 * watchers + (1 if operator else 0)
+    ws_base = base.replace("http://", "ws://")
+
+    def connected() -> None:
+        started["n"] += 1
+        if started["n"] == need:
+            ready.set()
+
+    async def telemetry(i: int, stop: asyncio.Event) -> None:
+        async with websockets.connect(ws_base + "/ws/telemetry", max_size=None) as ws:
+            connected()
+            while not stop.is_set():
+                try:
+                    await asyncio.wait_for(ws.recv(), 0.5)
+                except TimeoutError:
+                    continue
+                if ready.is_set():
+                    counts["telemetry"][i] += 1
+
+    async def viewer(i: int, stop: asyncio.Event) -> None:
+        async with websockets.connect(
+            f"ws://127.0.0.1:{vport}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None
+        ) as ws:
+            connected()
+            while not stop.is_set():
+                try:
+                    await asyncio.wait_for(ws.recv(), 0.5)
+                except TimeoutError:
+                    continue
+                if ready.is_set():
+                    counts["viser"][i] += 1
+
+    async def teleop(stop: asyncio.Event) -> None:
+        import httpx
+
+        async with httpx.AsyncClient(base_url=base) as http:
+            await http.post("/api/control/request", json={"client_id": "bench-operator"})
+        async with websockets.connect(ws_base + "/ws/teleop?client_id=bench-operator") as ws:
+            connected()
+            seq = 0
+
+            async def rx() -> None:
+                while not stop.is_set():
+                    try:
+                        msg = json.loads(await asyncio.wait_for(ws.recv(), 0.5))
+                    except TimeoutError:
+                        continue
+                    if msg["type"] == "ack":
+                        counts["acks"] += 1
+                    elif msg["type"] == "pong":
+                        counts["rtt_ms"].append((time.perf_counter() - msg["t_client"]) * 1e3)
+                    elif msg["type"] == "error":
+                        counts["teleop_errors"] += 1
+
+            task = asyncio.create_task(rx())
+            t0 = time.perf_counter()
+            while not stop.is_set():
+                k = time.perf_counter() - t0
+                axes = {"lx": 0.5 * np.sin(k), "ly": 0.5 * np.cos(k), "rx": 0.0, "ry": 0.0, "lt": 0.0, "rt": 0.0}
+                msg = {"type": "teleop", "seq": seq, "client_t": time.time(), "axes": axes, "buttons": [], "deadman": True}
+                await ws.send(json.dumps(msg))
+                seq += 1
+                if seq % 25 == 0:
+                    await ws.send(json.dumps({"type": "ping", "t_client": time.perf_counter()}))
+                await asyncio.sleep(0.04)
+            await task
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        tasks = [asyncio.create_task(telemetry(i, stop)) for i in range(watchers)]
+        tasks += [asyncio.create_task(viewer(i, stop)) for i in range(watchers)]
+        if operator:
+            tasks.append(asyncio.create_task(teleop(stop)))
+        await asyncio.wait_for(ready.wait(), 30)
+        out.put({"event": "ready"})
+        await asyncio.sleep(seconds)
+        stop.set()
+        await asyncio.gather(*tasks)
+
+    asyncio.run(main())
+    out.put({"event": "done", **counts})
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run(args: argparse.Namespace) -> dict:
+    import uvicorn
+
+    from app.console import ViserConsole
+    from app.server import create_app
+    from app.service import CellService, ServiceConfig
+
+    if args.seconds <= 0 or args.watchers < 0:
+        raise ValueError("--seconds must be > 0 and --watchers >= 0")
+    tmp = Path(tempfile.mkdtemp(prefix="ropotter-bench-console-"))
+    svc = CellService(ServiceConfig(sessions_dir=tmp / "sessions", checkpoints_dir=tmp / "checkpoints"))
+    port, vport = _free_port(), _free_port()
+    consoles: list[ViserConsole] = []
+
+    def factory(s):
+        consoles.append(ViserConsole(s, "127.0.0.1", vport))
+        return consoles[-1]
+
+    app = create_app(svc, viser_port=vport, console_factory=factory)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    while not server.started:
+        time.sleep(0.05)
+        if not th.is_alive():
+            raise RuntimeError("console server failed to start")
+    try:
+        if svc._loop is None or not svc._loop.running:
+            missing = [c.name + ": " + c.detail for c in svc.component_list() if not c.available]
+            raise RuntimeError(f"the control loop is not running; unavailable: {missing}; errors: {svc.state_dict()['errors']}")
+        period = svc._loop.period
+        ticks: list[float] = []
+        phase = {"on": False}
+        svc._loop.on_tick(lambda rec: ticks.append(rec.t_actual) if phase["on"] else None)
+        from tqdm import tqdm
+
+        def measure(label: str) -> tuple[dict, int]:
+            ticks.clear()
+            sent0 = consoles[0].messages_sent if consoles else 0
+            over0 = svc._loop.stats().overruns
+            phase["on"] = True
+            for _ in tqdm(range(int(args.seconds * 10)), desc=label, unit="0.1s", leave=False):
+                time.sleep(0.1)
+            phase["on"] = False
+            res = _jitter(list(ticks), period)
+            res["overruns"] = svc._loop.stats().overruns - over0
+            return res, (consoles[0].messages_sent - sent0) if consoles else 0
+
+        time.sleep(1.0)  # settle
+        ref, ref_sent = measure("0 clients")
+        ctx = mp.get_context("spawn")
+        q = ctx.Queue()
+        child = ctx.Process(
+            target=_clients_main,
+            args=(f"http://127.0.0.1:{port}", vport, args.watchers, not args.no_operator, args.seconds + 1.0, q),
+            daemon=True,
+        )
+        child.start()
+        msg = q.get(timeout=60)
+        if msg.get("event") != "ready":
+            raise RuntimeError(f"clients failed: {msg}")
+        time.sleep(0.5)
+        loaded, loaded_sent = measure(f"{args.watchers} watchers + operator")
+        counts = q.get(timeout=60)
+        child.join(timeout=10)
+        finger_moved = svc.snapshot().finger_position is not None
+    finally:
+        server.should_exit = True
+        th.join(timeout=15)
+    dur = args.seconds + 1.0
+    n_clients = args.watchers + (0 if args.no_operator else 1)
+    result = {
+        "clients": n_clients,
+        "watchers": args.watchers,
+        "operator": not args.no_operator,
+        "seconds_per_phase": args.seconds,
+        "jitter_p99_ms": loaded["jitter_p99_ms"],
+        "jitter_p99_ms_0_clients": ref["jitter_p99_ms"],
+        "jitter_ratio_vs_0_clients": loaded["jitter_p99_ms"] / max(ref["jitter_p99_ms"], 1e-9),
+        "loop_hz": loaded["rate_hz"],
+        "loop_hz_0_clients": ref["rate_hz"],
+        "overruns": loaded["overruns"],
+        "overruns_0_clients": ref["overruns"],
+        "jitter_max_ms": loaded.get("jitter_max_ms"),
+        "telemetry_msgs_per_s_per_client": float(np.mean(counts["telemetry"]) / dur) if args.watchers else 0.0,
+        "viser_msgs_per_s_per_client": float(np.mean(counts["viser"]) / dur) if args.watchers else 0.0,
+        "viser_scene_updates_per_s": loaded_sent / args.seconds,
+        "viser_scene_updates_per_s_0_clients": ref_sent / args.seconds,
+        "teleop_acks_per_s": counts["acks"] / dur,
+        "teleop_errors": counts["teleop_errors"],
+        "teleop_rtt_ms_p50": float(np.median(counts["rtt_ms"])) if counts["rtt_ms"] else None,
+        "finger_tracked": finger_moved,
+        "target_jitter_p99_ms": 5.0,
+        "pass": bool(loaded["jitter_p99_ms"] <= 5.0),
+    }
+    return result
