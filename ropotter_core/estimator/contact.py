@@ -68,7 +68,11 @@ def push_out(
     """Vertices inside the trace pushed along its surface normal until ``margin`` outside.
 
     Returns the new (N,2) vertices and the boolean mask of pushed ones; ``movable`` (N,) bool limits
-    which vertices may move (the wheel-attached row may not).
+    which vertices may move (the wheel-attached row may not). Near the axis the two mirrored halves of
+    the trace overlap (an off-axis finger leaves a ridge on the axis); there the nearer half's normal
+    points across the axis, so a vertex whose push would land in the other half or cross the axis is
+    pushed vertically instead (along its normal's z sign), as far as it takes to leave both halves
+    (bisection on the signed distance).
     """
     v = np.asarray(vertices, dtype=float)
     sd, n = trace.closest(v)
@@ -76,5 +80,24 @@ def push_out(
     if movable is not None:
         inside &= movable
     out = v.copy()
-    out[inside] += (margin - sd[inside])[:, None] * n[inside]
+    if not inside.any():
+        return out, inside
+    idx = np.flatnonzero(inside)
+    cand = v[idx] + (margin - sd[idx])[:, None] * n[idx]
+    sd_after, _ = trace.closest(cand)
+    crossed = np.sign(cand[:, 0]) * np.sign(v[idx, 0]) < 0  # slid over the axis into the other half
+    stuck = (sd_after < 0.0) | crossed
+    if stuck.any():
+        k = idx[stuck]
+        up = np.where(n[k, 1] >= 0.0, 1.0, -1.0)
+        lo = np.zeros(len(k))
+        hi = np.full(len(k), 2.0 * trace.radius + float(np.ptp(trace.axis_rz[:, 1])) + margin)
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            p = v[k] + np.column_stack([np.zeros(len(k)), up * mid])
+            outside = trace.closest(p)[0] >= margin
+            hi = np.where(outside, mid, hi)
+            lo = np.where(outside, lo, mid)
+        cand[stuck] = v[k] + np.column_stack([np.zeros(len(k)), up * hi])
+    out[idx] = cand
     return out, inside

@@ -14,10 +14,13 @@ One ``step`` is lines 7-17 of Algorithm 1 on the current cross-section observati
 * line 10, MoveVerticesToFit (``fit``), lines 11-16 the contact push (``contact.push_out``), line 17
   ARAPUpdate against M0 (``arap``), warm-started from the previous mesh and rotations.
 
-Constraints. The wheel-attached bottom row is always fixed. Clay is plastic: where it was last seen or
-last pushed is where it stays until seen or pushed again, so a vertex moved by the fit or by contact
-stays an ARAP constraint at its latest position (``anchors``); ARAP places every other vertex (the
-interior and the never-seen surface) as rigidly as possible with respect to M0. After the solve, free
+Constraints. The wheel-attached bottom row is always fixed, and the vertices the fit moves this step
+are fixed where they were seen. Clay is plastic: where the finger pushed it is where it stays until
+pushed again or seen elsewhere, so a vertex once moved by contact stays an ARAP constraint at its latest
+position (``anchors``: the memory of carving the cameras may not see). ARAP places every other vertex
+(the interior, the surface seen earlier but not now) as rigidly as possible with respect to M0; fitted
+vertices are not kept as anchors, because a stale anchor next to the finger folds the mesh when the
+finger drags clay past it. After the solve, free
 vertices that ARAP moved into the finger are pushed out and the solve repeats (``contact_passes``).
 
 Ablations: ``use_contact=False`` (Table I "Mesh w/o Contact") skips the push; ``use_arap=False``
@@ -175,24 +178,26 @@ class MeshEstimator:
         if c.use_contact and trace is not None:
             x, pushed = push_out(x, trace, c.contact_margin, movable)
             pushed_any |= pushed
-        anchored |= moved | pushed_any
+        anchored |= pushed_any
+        constrained = anchored | moved
 
         # line 17: ARAP against M0
         energy, iters = 0.0, 0
         angles = self._angles
         if c.use_arap:
             for p in range(c.contact_passes):
-                idx = np.flatnonzero(anchored)
+                idx = np.flatnonzero(constrained)
                 sol = self.arap.solve(idx, x[idx], init=x, init_angles=angles, max_iter=c.max_iter, tol=c.tol)
                 x, angles = sol.vertices, sol.angles
                 energy, iters = sol.energy, iters + sol.iterations
                 if not (c.use_contact and trace is not None) or p == c.contact_passes - 1:
                     break
-                x, pushed = push_out(x, trace, c.contact_margin, movable & ~anchored)
+                x, pushed = push_out(x, trace, c.contact_margin, movable & ~constrained)
                 if not pushed.any():
                     break
                 pushed_any |= pushed
                 anchored |= pushed
+                constrained |= pushed
         if not np.all(np.isfinite(x)):
             raise ValueError("mesh update produced non-finite vertices")
         inverted = int((triangle_areas(x, self.m0.faces) <= 0).sum())
