@@ -1,0 +1,239 @@
+"""Table I of the paper: how well RoPotter-Mesh recovers the occluded cross-section, with its ablations.
+
+Each session runs the scripted bowl trajectory (``cell.scripts.bowl_trajectory``) on the clay model at
+25 Hz; an observation (the visible part of the cross-section) arrives once per wheel revolution
+(``obs_every`` ticks) and the four rows are computed side by side from the same observations:
+
+* ``Reference CS [Observed]``: the final unoccluded cross-section itself (cs = 0 by definition);
+* ``Mesh w/o Contact``, ``Mesh w/o ARAP``, ``Mesh [Proposed]``: ``MeshEstimator`` with its options.
+
+Metrics, as the paper defines them (UCD = mean unsquared nearest-neighbour distance, mm):
+``cs_mm`` = UCD(final unoccluded observed cross-section -> the prediction's points: mesh vertices),
+``fp_mm`` = UCD(final unoccluded observed full cloud -> the prediction revolved about the wheel axis),
+and ``gt_mm`` (which the paper could not measure) = BCD(the prediction's boundary, resampled every
+0.5 mm -> the simulator's true cross-section, base included).
+
+Occlusion. Until the simulated cell's cameras land, observations come from the clay model's true
+cross-section (``source = "ground_truth_sections"``) through a line-of-sight test in the section plane:
+a point is seen when the straight line to one of two cameras (above the wheel, and level with the
+clay at the side, which over one revolution sees both halves) crosses neither the clay's own section
+(the bowl's walls hide its inside) nor the finger's trace grown by ``finger_shadow`` (the finger hides
+the clay next to it). The final "unoccluded" observation is taken with the finger lifted away.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ropotter_core.eval.chamfer import bcd_mm, ucd_mm
+
+ROWS = ("Reference CS [Observed]", "Mesh w/o Contact", "Mesh w/o ARAP", "Mesh [Proposed]")
+
+
+@dataclass(frozen=True)
+class MeshEvalConfig:
+    tasks: tuple[str, ...] = ("wide", "tall")
+    masses_kg: tuple[float, ...] = (0.30,)
+    duration: float = 60.0  # s of bowl-making per session
+    dt: float = 0.04  # control tick (25 Hz)
+    obs_every: int = 8  # ticks per observation: one wheel revolution at 3 rev/s
+    section_spacing: float = 0.0015  # sampling of the visible section, m
+    full_points: int = 4096  # surface samples of the final full cloud
+    revolve_n: int = 180  # angles the predicted section is revolved at
+    finger_shadow: float = 0.003  # clay within this of the finger is hidden, m
+    camera_top: tuple[float, float] = (0.0, 0.45)  # (x, z) in the section plane, m
+    camera_side: tuple[float, float] = (0.40, 0.12)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.tasks or not self.masses_kg:
+            raise ValueError("mesh eval needs at least one task and one mass")
+        if self.duration < 20.0:
+            raise ValueError(f"duration must be >= 20 s (the bowl script's minimum), got {self.duration}")
+        if self.obs_every < 1 or not (self.dt > 0):
+            raise ValueError("obs_every must be >= 1 and dt > 0")
+
+
+def _segments_cross(p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) bool: does segment p_i q_i cross any of the segments a_j b_j (proper intersections)?"""
+    def cross(u, v):
+        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+    d = (q - p)[:, None, :]
+    e = (b - a)[None, :, :]
+    ap = a[None, :, :] - p[:, None, :]
+    den = cross(d, e)
+    ok = np.abs(den) > 1e-18
+    den = np.where(ok, den, 1.0)
+    t = cross(ap, e) / den
+    s = cross(ap, d) / den
+    return np.any(ok & (t > 1e-9) & (t < 1 - 1e-9) & (s >= 0) & (s <= 1), axis=1)
+
+
+def visible(points: np.ndarray, outline: np.ndarray, cameras: list[np.ndarray], blockers=None) -> np.ndarray:
+    """Mask of (N,2) section points in view of at least one camera (line of sight in the section plane).
+
+    ``outline`` is the clay's closed section polygon (both halves); ``blockers`` optional (M,2)
+    polylines (closed) that also block. The side camera is used mirrored for points at x < 0 (the
+    wheel turns that half towards it).
+    """
+    segs = [outline]
+    if blockers is not None:
+        segs.extend(blockers)
+    a = np.vstack([s[:-1] for s in segs])
+    b = np.vstack([s[1:] for s in segs])
+    seen = np.zeros(len(points), dtype=bool)
+    for cam in cameras:
+        c = np.broadcast_to(cam, points.shape).copy()
+        if cam[0] != 0.0:
+            c[:, 0] = np.where(points[:, 0] < 0, -cam[0], cam[0])
+        direction = c - points
+        start = points + 5e-4 * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+        seen |= ~_segments_cross(start, c, a, b)
+    return seen
+
+
+def _outline(state) -> np.ndarray:
+    """Closed section polygon of the clay, both halves: the boundary chain (r, z) mirrored."""
+    half = state.boundary()
+    right = half
+    left = half[::-1] * np.array([-1.0, 1.0])
+    poly = np.vstack([right, left])
+    return np.vstack([poly, poly[:1]])
+
+
+def _trace_polygon(trace, grow: float) -> list[np.ndarray]:
+    """The finger trace grown by ``grow``, as closed polygons on both halves of the section."""
+    phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    polys = []
+    r = trace.radius + grow
+    for sgn in (1.0, -1.0):
+        pts = []
+        for c in trace.axis_rz[[0, -1]]:
+            pts.append(np.column_stack([sgn * c[0] + r * np.cos(phi), c[1] + r * np.sin(phi)]))
+        from scipy.spatial import ConvexHull
+
+        allp = np.vstack(pts)
+        hv = allp[ConvexHull(allp).vertices]
+        polys.append(np.vstack([hv, hv[:1]]))
+    return polys
+
+
+def revolve(section_xz: np.ndarray, n: int) -> np.ndarray:
+    """(N,2) section points revolved about the wheel axis at ``n`` angles: (N*n, 3) in W."""
+    r = np.abs(section_xz[:, 0])
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.column_stack([
+        np.outer(r, np.cos(phi)).ravel(), np.outer(r, np.sin(phi)).ravel(), np.repeat(section_xz[:, 1], n)
+    ])
+
+
+def resample_polyline(poly: np.ndarray, spacing: float) -> np.ndarray:
+    seg = np.diff(poly, axis=0)
+    L = np.linalg.norm(seg, axis=1)
+    s = np.concatenate([[0.0], np.cumsum(L)])
+    u = np.arange(0.0, s[-1], spacing)
+    i = np.clip(np.searchsorted(s, u, side="right") - 1, 0, len(L) - 1)
+    f = (u - s[i]) / np.maximum(L[i], 1e-15)
+    return poly[i] + f[:, None] * seg[i]
+
+
+def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None) -> dict:
+    """One scripted bowl session; returns {row: {cs_mm, fp_mm, gt_mm}} plus session facts."""
+    from ropotter_core.cell.clay import ClayConfig, ClayModel
+    from ropotter_core.cell.scripts import bowl_trajectory
+    from ropotter_core.estimator.contact import finger_trace
+    from ropotter_core.estimator.estimator import MeshEstimator, MeshEstimatorConfig
+    from ropotter_core.types import FingerGeometry
+
+    finger = FingerGeometry()
+    clay = ClayModel(ClayConfig(mass_kg=mass_kg), seed=cfg.seed)
+    traj = bowl_trajectory(task, clay.config, finger, duration=cfg.duration)
+    cams = [np.asarray(cfg.camera_top, dtype=float), np.asarray(cfg.camera_side, dtype=float)]
+
+    def observe(pose):
+        st = clay.state()
+        pts = st.cross_section(cfg.section_spacing)
+        blockers = None
+        if pose is not None:
+            tr = finger_trace(finger, pose)
+            keep = tr.closest(pts)[0] > cfg.finger_shadow
+            pts = pts[keep]
+            blockers = _trace_polygon(tr, cfg.finger_shadow)
+        return pts[visible(pts, _outline(st), cams, blockers)]
+
+    first = observe(None)
+    variants = {
+        "Mesh w/o Contact": MeshEstimatorConfig(use_contact=False),
+        "Mesh w/o ARAP": MeshEstimatorConfig(use_arap=False),
+        "Mesh [Proposed]": MeshEstimatorConfig(),
+    }
+    ests = {k: MeshEstimator(first, finger, c, t=0.0) for k, c in variants.items()}
+    n_ticks = int(round(cfg.duration / cfg.dt))
+    prev, obs, failed, n_obs, coverage = None, first, 0, 1, []
+    for k in range(1, n_ticks + 1):
+        t = k * cfg.dt
+        pose = traj(t)
+        clay.step(finger, prev, pose)
+        prev = pose
+        if k % cfg.obs_every == 0:
+            obs = observe(pose)
+            n_obs += 1
+            coverage.append(len(obs) / max(len(clay.state().cross_section(cfg.section_spacing)), 1))
+        for est in ests.values():
+            failed += not est.step(obs, pose, t).ok
+        if progress is not None:
+            progress.update(1)
+
+    st = clay.state()
+    final_cs = observe(None)
+    full = st.surface_points(cfg.full_points, seed=cfg.seed, include_base=False)
+    r = np.hypot(full[:, 0], full[:, 1])
+    full = full[visible(np.column_stack([r, full[:, 2]]), _outline(st), cams)]
+    truth = resample_polyline(_outline(st), 0.0005)
+
+    out = {ROWS[0]: {"cs_mm": ucd_mm(final_cs, final_cs), "fp_mm": ucd_mm(full, revolve(final_cs, cfg.revolve_n)),
+                     "gt_mm": bcd_mm(final_cs, truth)}}
+    for name, est in ests.items():
+        e = est.estimate
+        out[name] = {
+            "cs_mm": ucd_mm(final_cs, e.vertices),
+            "fp_mm": ucd_mm(full, revolve(e.vertices, cfg.revolve_n)),
+            "gt_mm": bcd_mm(resample_polyline(e.boundary_polyline, 0.0005), truth),
+            "inverted": int(e.inverted),
+        }
+    facts = {
+        "task": task, "mass_kg": mass_kg, "observations": n_obs, "failed_steps": failed,
+        "mean_visible_fraction": float(np.mean(coverage)) if coverage else 1.0,
+        "final_height_mm": 1e3 * st.height, "final_diameter_mm": 1e3 * st.outer_diameter,
+    }
+    return {"rows": out, "session": facts}
+
+
+def evaluate(cfg: MeshEvalConfig | None = None, show_progress: bool = True) -> dict:
+    """All sessions; Table I rows averaged over them."""
+    from tqdm import tqdm
+
+    cfg = cfg or MeshEvalConfig()
+    sessions = [(t, m) for t in cfg.tasks for m in cfg.masses_kg]
+    n_ticks = int(round(cfg.duration / cfg.dt))
+    results = []
+    with tqdm(total=n_ticks * len(sessions), desc="eval mesh", unit="tick", disable=not show_progress) as bar:
+        for task, mass in sessions:
+            results.append(run_session(task, mass, cfg, bar))
+    table = {}
+    for row in ROWS:
+        table[row] = {m: float(np.mean([r["rows"][row][m] for r in results])) for m in ("cs_mm", "fp_mm", "gt_mm")}
+    prop = table["Mesh [Proposed]"]
+    return {
+        "source": "ground_truth_sections",
+        "table": table,
+        "sessions": [r["session"] | {"rows": r["rows"]} for r in results],
+        "targets": {"cs_mm": 1.5, "fp_mm": 2.6},
+        "meets_targets": bool(prop["cs_mm"] <= 1.5 and prop["fp_mm"] <= 2.6),
+        "ablations_worse": bool(all(
+            table[r]["cs_mm"] > prop["cs_mm"] and table[r]["fp_mm"] > prop["fp_mm"] for r in ROWS[1:3]
+        )),
+    }
