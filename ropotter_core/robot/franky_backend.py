@@ -50,7 +50,7 @@ class FrankyBackend:
         realtime: bool = False,
         clock: Callable[[], float] = time.monotonic,
         ik_position_tolerance: float = 5e-4,
-        stale_after: float = 0.1,
+        stale_after: float = 1.0,
     ) -> None:
         if not hostname or not isinstance(hostname, str):
             raise ValueError(f"hostname must be a non-empty string, got {hostname!r}")
