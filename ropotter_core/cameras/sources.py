@@ -1,0 +1,120 @@
+"""Choosing and wrapping camera sources: ``make_camera_source("sim" | "realsense", serials, calibration)``.
+
+The console and the recorder take whatever this returns; every source yields ``CameraFrame``s, so
+frames from real cameras are recorded and replayed exactly like simulated ones.
+
+Wrappers (both plain ``CameraSource``s around another one):
+- ``ClaimedPoseSource``: frames claim given poses instead of their own, the situation of an
+  uncalibrated or knocked camera; calibrating it must recover the true pose.
+- ``CalibratedSource``: frames carry the calibration's ``T_W_C`` for their camera.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from ropotter_core.cameras.calibration import Calibration
+from ropotter_core.types import CameraFrame, CameraSource
+
+CAMERA_KINDS = ("sim", "realsense")
+
+
+class ClaimedPoseSource:
+    """Frames from ``source`` whose ``T_W_C`` is replaced by ``claimed[camera_id]``."""
+
+    def __init__(self, source: CameraSource, claimed: Mapping[str, np.ndarray]) -> None:
+        self.source = source
+        self.claimed = {k: np.asarray(v, dtype=float).copy() for k, v in claimed.items()}
+
+    def frames(self, t: float) -> list[CameraFrame]:
+        return [
+            replace(f, T_W_C=self.claimed[f.camera_id].copy()) if f.camera_id in self.claimed else f
+            for f in self.source.frames(t)
+        ]
+
+
+class CalibratedSource:
+    """Frames from ``source`` with each camera's pose taken from ``calibration``.
+
+    ``serials`` are the cameras ``source`` will deliver (checked against the calibration up front);
+    ``serial_of`` maps a frame's ``camera_id`` to its serial when they differ.
+    """
+
+    def __init__(
+        self,
+        source: CameraSource,
+        calibration: Calibration,
+        serials: Sequence[str],
+        serial_of: Mapping[str, str] | None = None,
+    ) -> None:
+        calibration.require_serials(serials)
+        self.source = source
+        self.calibration = calibration
+        self.serial_of = dict(serial_of or {})
+        self._T = {s: calibration.T_W_C(s) for s in serials}
+
+    def frames(self, t: float) -> list[CameraFrame]:
+        out = []
+        for f in self.source.frames(t):
+            serial = self.serial_of.get(f.camera_id, f.camera_id)
+            if serial not in self._T:
+                raise ValueError(
+                    f"camera {serial!r} delivered frames but is not calibrated ({sorted(self._T)})"
+                )
+            out.append(replace(f, T_W_C=self._T[serial].copy()))
+        return out
+
+    def __getattr__(self, name: str) -> Any:  # health(), close(), cameras ... of the wrapped source
+        return getattr(self.source, name)
+
+
+def parse_serials(text: str | Sequence[str] | None) -> list[str]:
+    """'A,B' (or a list) -> ['A', 'B']; refuses empty names and repeats."""
+    if text is None:
+        return []
+    items = [s.strip() for s in text.split(",")] if isinstance(text, str) else [str(s).strip() for s in text]
+    if text and any(not s for s in items):
+        raise ValueError(f"camera serials must be comma-separated non-empty names, got {text!r}")
+    if len(set(items)) != len(items):
+        raise ValueError(f"camera serials repeat a camera: {items}")
+    return [s for s in items if s]
+
+
+def make_camera_source(
+    kind: str,
+    serials: str | Sequence[str] | None = None,
+    calibration: Calibration | str | None = None,
+    *,
+    cell: Any | None = None,
+    config: Any | None = None,
+    opener: Any | None = None,
+) -> CameraSource:
+    """The camera source for ``ropotter console --cameras KIND --camera-serials A,B``.
+
+    - ``"realsense"``: the D415s by serial (all connected ones when none given), poses from
+      ``calibration`` (a Calibration or a JSON path; a calibration for other serials is refused).
+      Without a calibration frames claim the camera frame itself (identity T_W_C): only what
+      ``ropotter calibrate`` needs. ``config``: a RealSenseConfig; ``opener``: see realsense.py.
+    - ``"sim"``: the simulated cell's cameras (``cell``: a ``ropotter_core.cell.Cell``, built with
+      defaults when None); ``serials`` name the sim cameras to keep (their camera ids); with a
+      calibration, frames carry the calibrated poses instead of the simulator's true ones.
+    """
+    if kind not in CAMERA_KINDS:
+        raise ValueError(f"cameras must be one of {CAMERA_KINDS}, got {kind!r}")
+    names = parse_serials(serials)
+    if isinstance(calibration, str):
+        calibration = Calibration.load(calibration, serials=names or None)
+    if kind == "realsense":
+        from ropotter_core.cameras.realsense import RealSenseSource
+
+        return RealSenseSource.open(names or None, calibration, config, opener=opener)
+    from ropotter_core.cameras.sim import SimCellCameras
+
+    src = SimCellCameras(cell, names or None)
+    if calibration is not None:
+        return CalibratedSource(src, calibration, src.camera_ids)
+    return src
