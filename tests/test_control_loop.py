@@ -231,7 +231,7 @@ def test_full_chain_with_the_simulated_cell(kin):
     recs = []
     loop.on_tick(recs.append)
     loop.run(n_ticks=25)
-    assert all(r.cell is not None for r in recs)
+    assert recs[0].cell is None and all(r.cell is not None for r in recs[1:])  # tick 0 sets the origin
     assert np.isclose(cell.t, recs[-1].t_actual, atol=1e-9)
     last = recs[-1]
     assert np.allclose(last.cell.finger_pose.position, last.state.finger_pose.position)

@@ -252,7 +252,7 @@ class ControlLoop:
             advance(dt)
         state = self.backend.state()
         cell_tick = None
-        if self.cell is not None:
+        if self.cell is not None and dt > 0:  # the first tick only establishes the time origin
             cell_tick = self.cell.step(dt, state.finger_pose)
 
         # where a relative input integrates from: the last safe command (deterministic, no lag build-up)

@@ -56,12 +56,20 @@ def flange_to_finger(finger: FingerGeometry) -> pin.SE3:
     return pin.SE3(R, np.array([0.0, 0.0, finger.length + finger.mount_offset]))
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross costs ~40 us of axis juggling per call; this is the IK's hot path
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def pose_to_se3(p: Pose) -> pin.SE3:
-    return pin.SE3(p.rotation.as_matrix(), p.position.copy())
+    w, x, y, z = p.quat_wxyz
+    return pin.SE3(pin.Quaternion(w, x, y, z).toRotationMatrix(), p.position.copy())
 
 
 def se3_to_pose(M: pin.SE3) -> Pose:
-    return Pose.from_matrix(M.homogeneous)
+    # pinocchio's quaternion (x, y, z, w) is ~50x cheaper than a SciPy Rotation round trip
+    x, y, z, w = pin.Quaternion(M.rotation).coeffs()
+    return Pose(M.translation.copy(), np.array([w, x, y, z]))
 
 
 @dataclass(frozen=True)
@@ -118,6 +126,8 @@ class FR3Kinematics:
 
     def check_q(self, q: np.ndarray) -> np.ndarray:
         q = np.asarray(q, dtype=float).reshape(-1)
+        if q.shape == (N_JOINTS,) and np.isfinite(q).all():
+            return q
         if q.shape != (N_JOINTS,):
             raise ValueError(f"q must have {N_JOINTS} joint angles, got shape {q.shape}")
         if not np.all(np.isfinite(q)):
@@ -183,20 +193,22 @@ class FR3Kinematics:
         best = (np.inf, q.copy(), np.inf, np.inf)
         lam2 = damping**2
         eye6 = np.eye(6)
+        eye3 = np.eye(3)
         for it in range(max_iter + 1):
-            pin.forwardKinematics(model, data, q)
+            # one pass computes the placements and the joint Jacobians (no second FK for J)
+            pin.computeJointJacobians(model, data, q)
             M = pin.updateFramePlacement(model, data, fid)
             e_p = oMdes.translation - M.translation
             if self.roll_free:
                 z = M.rotation[:, 2]
-                e_r = np.cross(z, z_des)
+                e_r = _cross(z, z_des)
                 s = np.linalg.norm(e_r)
                 c = float(np.dot(z, z_des))
                 ang = np.arctan2(s, c)
                 if s > 1e-12:
                     e_r = e_r * (ang / s)
                 elif c < 0:  # exactly opposite: any perpendicular axis
-                    e_r = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+                    e_r = _cross(z, np.array([1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0]))
                     e_r *= np.pi / np.linalg.norm(e_r)
             else:
                 e_r = M.rotation @ pin.log3(M.rotation.T @ oMdes.rotation)
@@ -209,10 +221,10 @@ class FR3Kinematics:
                 return IKResult(q.copy(), True, pe, ang, it)
             if it == max_iter:
                 break
-            J = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            J = pin.getFrameJacobian(model, data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
             err = np.concatenate([e_p, e_r])
             if self.roll_free:
-                P = np.eye(3) - np.outer(z, z)
+                P = eye3 - np.outer(z, z)
                 J = J.copy()
                 J[3:] = P @ J[3:]
             dq = J.T @ np.linalg.solve(J @ J.T + lam2 * eye6, err)
