@@ -56,3 +56,20 @@ def test_2d_clouds_and_nn_distances():
 def test_bad_input_is_a_clear_error(s, t, msg):
     with pytest.raises(ValueError, match=msg):
         ucd(s, t)
+
+
+def test_ucd_to_revolved_is_the_distance_to_the_surface_of_revolution():
+    from ropotter_core.eval.chamfer import ucd_to_revolved
+
+    # a cylinder of radius 50 mm, z in [0, 60 mm]: its outer wall as a dense (r, z) boundary
+    z = np.linspace(0, 0.06, 6001)
+    prof = np.column_stack([np.full_like(z, 0.05), z])
+    rng = np.random.default_rng(0)
+    th = rng.uniform(0, 2 * np.pi, 500)
+    off = rng.uniform(-0.002, 0.002, 500)
+    pts = np.column_stack([(0.05 + off) * np.cos(th), (0.05 + off) * np.sin(th), rng.uniform(0.01, 0.05, 500)])
+    assert ucd_to_revolved(pts, prof) == pytest.approx(np.abs(off).mean(), abs=2e-6)
+    # mirrored (x < 0) halves of a cross-section count as the same radius
+    assert ucd_to_revolved(pts, prof * [-1, 1]) == pytest.approx(np.abs(off).mean(), abs=2e-6)
+    with pytest.raises(ValueError, match="profile_rz"):
+        ucd_to_revolved(pts, np.zeros((3, 3)))

@@ -111,3 +111,17 @@ def test_signed_angle_keeps_direction_and_rotation_roundtrip():
     np.testing.assert_allclose(rotate_z(rotate_z(p, 0.8), -0.8), p, atol=1e-15)
     np.testing.assert_allclose(rot_z(np.pi / 2) @ [1, 0, 0], [0, 1, 0], atol=1e-15)
     assert wrap_angle(3 * np.pi) == pytest.approx(-np.pi)
+
+
+def test_voxel_merge_dense_path_equals_sort_path():
+    p = bowl_cloud(20000, seed=3)
+    parts = [VoxelSums.from_points(c, 0.0015) for c in np.array_split(p, 9)]
+    dense = VoxelSums.merge(parts)
+    sort = VoxelSums.merge(parts, max_dense_cells=0)
+    assert np.array_equal(dense.keys, sort.keys)
+    np.testing.assert_array_equal(dense.counts, sort.counts)
+    np.testing.assert_allclose(dense.sums, sort.sums, rtol=1e-12, atol=1e-15)
+    # negative coordinates and a far-apart pair fall back to the sort path, same answer
+    far = [VoxelSums.from_points(np.array([[-1.0, -1.0, -1.0]]), 0.001), parts[0]]
+    a, b = VoxelSums.merge(far), VoxelSums.merge(far, max_dense_cells=0)
+    assert np.array_equal(a.keys, b.keys)

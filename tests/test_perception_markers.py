@@ -154,7 +154,7 @@ def test_disagreeing_markers_are_flagged_and_the_one_near_prediction_kept():
     }
     est = tr.update(bad, 0.04)
     assert "markers_disagree" in est.flags and est.markers == ("green",)
-    assert wrap_angle(est.angle - a) == pytest.approx(0.0, abs=1e-9)
+    assert wrap_angle(est.angle - a) == pytest.approx(0.0, abs=1e-4)
 
 
 def test_config_rejects_bad_values():
@@ -162,5 +162,5 @@ def test_config_rejects_bad_values():
         MarkerConfig(colors={"red": (300, 0, 0)})
     with pytest.raises(ValueError, match="chroma_tol"):
         MarkerConfig(chroma_tol=0.0)
-    with pytest.raises(ValueError, match="rate_smoothing"):
-        WheelAngleTracker(rate_smoothing=0.0)
+    with pytest.raises(ValueError, match="accel_noise"):
+        WheelAngleTracker(accel_noise=0.0)

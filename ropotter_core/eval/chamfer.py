@@ -58,3 +58,23 @@ def ucd_mm(source: np.ndarray, target: np.ndarray) -> float:
 def bcd_mm(a: np.ndarray, b: np.ndarray) -> float:
     """``bcd`` of clouds in metres, reported in millimetres."""
     return 1e3 * bcd(a, b)
+
+
+def ucd_to_revolved(source: np.ndarray, profile_rz: np.ndarray) -> float:
+    """UCD from an (N, 3) cloud to a surface of revolution about z given by its (M, 2) (r, z) boundary.
+
+    Exact up to the boundary's sampling (pass it densely, e.g. 0.1 mm): the nearest point of a surface
+    of revolution to a point lies in that point's meridian half-plane, so the 3D distance is the 2D
+    distance from (sqrt(x^2 + y^2), z) to the boundary. Avoids the bias of a sampled 3D ground truth,
+    whose own spacing adds to every nearest-neighbour distance.
+    """
+    s = _cloud("source", source)
+    if s.shape[1] != 3:
+        raise ValueError(f"source must be (N, 3), got shape {s.shape}")
+    prof = _cloud("profile_rz", profile_rz)
+    if prof.shape[1] != 2:
+        raise ValueError(f"profile_rz must be (M, 2) (r, z), got shape {prof.shape}")
+    rz = np.column_stack([np.hypot(s[:, 0], s[:, 1]), s[:, 2]])
+    prof = np.column_stack([np.abs(prof[:, 0]), prof[:, 1]])
+    d, _ = cKDTree(prof).query(rz)
+    return float(d.mean())

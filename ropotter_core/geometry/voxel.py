@@ -57,17 +57,39 @@ class VoxelSums:
         return VoxelSums(keys, out, np.bincount(inv, weights=counts, minlength=m).astype(np.int64))
 
     @classmethod
-    def merge(cls, parts: list[VoxelSums]) -> VoxelSums:
-        """Combine reductions made on the same grid: equal keys add their sums and counts."""
+    def merge(cls, parts: list[VoxelSums], max_dense_cells: int = 4_000_000) -> VoxelSums:
+        """Combine reductions made on the same grid: equal keys add their sums and counts.
+
+        When the occupied voxels fit a bounding box of at most ``max_dense_cells`` cells (a pot's
+        revolution at 1.5 mm: ~10^5), the sums are accumulated with ``bincount`` over the box's flat
+        index, which needs no sort and is several times faster than ``np.unique`` on the ~40k keys of
+        a revolution; the result is identical (flat box order is sorted key order).
+        """
         parts = [p for p in parts if len(p.keys)]
         if not parts:
             return cls.empty()
         if len(parts) == 1:
             return parts[0]
-        keys, inv = np.unique(np.concatenate([p.keys for p in parts]), return_inverse=True)
-        return cls._reduce(
-            keys, inv, np.concatenate([p.sums for p in parts]), np.concatenate([p.counts for p in parts])
-        )
+        keys = np.concatenate([p.keys for p in parts])
+        sums = np.concatenate([p.sums for p in parts])
+        counts = np.concatenate([p.counts for p in parts])
+        i, j, k = keys >> (2 * _BITS), (keys >> _BITS) & _MASK, keys & _MASK
+        lo = np.array([i.min(), j.min(), k.min()])
+        shape = np.array([i.max(), j.max(), k.max()]) - lo + 1
+        n_cells = int(np.prod(shape))
+        if n_cells > max_dense_cells:
+            uk, inv = np.unique(keys, return_inverse=True)
+            return cls._reduce(uk, inv, sums, counts)
+        flat = ((i - lo[0]) * shape[1] + (j - lo[1])) * shape[2] + (k - lo[2])
+        cnt = np.bincount(flat, weights=counts, minlength=n_cells)
+        occ = np.flatnonzero(cnt)
+        out = np.empty((len(occ), 3))
+        for c in range(3):
+            out[:, c] = np.bincount(flat, weights=sums[:, c], minlength=n_cells)[occ]
+        oi, rem = np.divmod(occ, shape[1] * shape[2])
+        oj, ok = np.divmod(rem, shape[2])
+        uk = ((oi + lo[0]) << (2 * _BITS)) | ((oj + lo[1]) << _BITS) | (ok + lo[2])
+        return VoxelSums(uk.astype(np.int64), out, cnt[occ].astype(np.int64))
 
     def centroids(self) -> np.ndarray:
         """(M, 3) mean of the points in each voxel."""

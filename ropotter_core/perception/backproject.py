@@ -66,3 +66,23 @@ class RayCache:
         pts[:, 1] = rays[1, idx] * d + o[1]
         pts[:, 2] = zw
         return pts, color.reshape(-1, 3)[idx], n_valid
+
+    def heights(self, frame: CameraFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixel indices with a return, their depth along the ray (m) and their height z in W (m)."""
+        depth = np.asarray(frame.depth)
+        flat = depth.ravel()
+        idx = np.flatnonzero(flat)
+        d = flat[idx] * float(frame.depth_scale)
+        rays = self.rays(frame)
+        zw = rays[2, idx] * d + float(frame.T_W_C[2][3])
+        return idx, d, zw
+
+    def xyz(self, frame: CameraFrame, idx: np.ndarray, d: np.ndarray, zw: np.ndarray) -> np.ndarray:
+        """(N, 3) points in W of pixels ``idx`` at depths ``d`` with heights ``zw`` (from ``heights``)."""
+        rays = self.rays(frame)
+        o = np.asarray(frame.T_W_C, dtype=np.float64)[:3, 3]
+        pts = np.empty((len(idx), 3))
+        pts[:, 0] = rays[0, idx] * d + o[0]
+        pts[:, 1] = rays[1, idx] * d + o[1]
+        pts[:, 2] = zw
+        return pts

@@ -43,14 +43,19 @@ def clay_mask(
     exclude: np.ndarray | None = None,
 ) -> np.ndarray:
     """Boolean mask of the (N, 3) points in W that are clay. ``exclude`` marks points already known
-    not to be (the markers)."""
+    not to be (the markers; the pipeline drops marker-coloured points before)."""
     z = points[:, 2]
     keep = (z > cfg.wheel_clearance) & (z < cfg.max_height)
     keep &= points[:, 0] ** 2 + points[:, 1] ** 2 < cfg.radius**2
     if exclude is not None:
         keep &= ~exclude
-    if finger is not None and finger_pose is not None:
-        idx = np.flatnonzero(keep)
-        inside = finger.contains(points[idx], finger_pose, margin=cfg.finger_margin)
-        keep[idx[inside]] = False
+    if finger is not None and finger_pose is not None and keep.any():
+        # exact capsule test only for the points inside the capsule's bounding box
+        a, b = finger.segment(finger_pose)
+        grow = finger.radius + cfg.finger_margin
+        lo, hi = np.minimum(a, b) - grow, np.maximum(a, b) + grow
+        idx = np.flatnonzero(keep & np.all((points >= lo) & (points <= hi), axis=1))
+        if len(idx):
+            inside = finger.contains(points[idx], finger_pose, margin=cfg.finger_margin)
+            keep[idx[inside]] = False
     return keep

@@ -24,11 +24,11 @@ from ropotter_core.perception.backproject import RayCache
 from ropotter_core.perception.crop import CropConfig, clay_mask
 from ropotter_core.perception.markers import (
     AngleEstimate,
+    MarkerColorTable,
     MarkerConfig,
     MarkerDetection,
     WheelAngleTracker,
-    detect_markers,
-    marker_masks,
+    centroids,
 )
 from ropotter_core.perception.revolution import Revolution, RevolutionConfig, RevolutionMerger
 from ropotter_core.types import CameraFrame, FingerGeometry, Observation, Pose
@@ -41,6 +41,7 @@ class PerceptionConfig:
     crop: CropConfig = field(default_factory=CropConfig)
     revolution: RevolutionConfig = field(default_factory=RevolutionConfig)
     expected_rate_hz: float = 3.0  # the wheel's nominal rate, the unwrapping prior (+ is counter-clockwise)
+    accel_noise: float = 1.0  # rad^2/s^3, how fast the wheel rate may wander (the angle filter)
 
 
 @dataclass(frozen=True)
@@ -69,16 +70,21 @@ _EMPTY = np.empty((0, 3))
 
 
 class Perception:
-    """Marker tracking, cropping, de-rotation and the revolution merge, for a stream of frames."""
+    """Marker tracking, cropping, de-rotation and the revolution merge, for a stream of frames.
+
+    State kept between frames: the angle filter (two references, angle, rate, 2x2 covariance), each
+    camera's pixel rays, and the open window's per-frame voxel sums (a few thousand voxels each).
+    """
 
     def __init__(self, config: PerceptionConfig | None = None) -> None:
         self.config = config or PerceptionConfig()
         self._rays = RayCache()
+        self._colors = MarkerColorTable(self.config.markers)
         self.reset()
 
     def reset(self) -> None:
         """Forget the reference, the track and the buffer (new clay, new session)."""
-        self.tracker = WheelAngleTracker(self.config.expected_rate_hz)
+        self.tracker = WheelAngleTracker(self.config.expected_rate_hz, accel_noise=self.config.accel_noise)
         self.merger = RevolutionMerger(self.config.revolution)
         self.last_t: float | None = None
         self.last_observation: Observation | None = None
@@ -90,21 +96,56 @@ class Perception:
         """The latest measured wheel angle (rad, unwrapped), None before the first."""
         return self.tracker.angle
 
+    # ------------------------------------------------------------------ selection of candidate points
+    def _z_bounds(self) -> tuple[float, float, float]:
+        c = self.config
+        return c.markers.max_height, c.crop.wheel_clearance, c.crop.max_height
+
+    def _split_cloud(self, points: np.ndarray, colors: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Clay candidates (by height, not marker-coloured) and each marker's candidate points."""
+        mh, lo, hi = self._z_bounds()
+        z = points[:, 2]
+        lab = self._colors.labels(colors)
+        near = np.abs(z) < mh
+        markers = {k: points[near & (lab == j + 1)] for j, k in enumerate(self._colors.names)}
+        clay = points[(z > lo) & (z < hi) & (lab == 0)]
+        return clay, markers
+
+    def _split_frame(self, frame: CameraFrame) -> tuple[np.ndarray, dict[str, np.ndarray], int]:
+        """The same from a depth image, making x, y only for the pixels that can matter."""
+        mh, lo, hi = self._z_bounds()
+        idx, d, zw = self._rays.heights(frame)
+        col = frame.color.reshape(-1, 3)
+        near = np.flatnonzero(np.abs(zw) < mh)
+        lab = self._colors.labels(np.take(col, idx[near], axis=0))  # take: ~6x faster than col[...]
+        markers = {}
+        for j, k in enumerate(self._colors.names):
+            sel = near[lab == j + 1]
+            markers[k] = self._rays.xyz(frame, idx[sel], d[sel], zw[sel])
+        up = np.flatnonzero((zw > lo) & (zw < hi))
+        up = up[self._colors.labels(np.take(col, idx[up], axis=0)) == 0]
+        clay = self._rays.xyz(frame, idx[up], d[up], zw[up])
+        return clay, markers, len(idx)
+
+    # ------------------------------------------------------------------ entry points
     def process(self, frame: CameraFrame, finger_pose: Pose | None) -> FrameResult:
         """One camera frame with the finger pose at the frame's time (None: no finger in view)."""
         if not isinstance(frame, CameraFrame):
             raise ValueError(f"frame must be a CameraFrame, got {type(frame).__name__}")
-        cfg = self.config
-        # only heights where a marker or clay can be: the splash pan, the wheel's rim band and the
-        # background never become points (the crop would drop them anyway)
-        z_range = (-cfg.markers.max_height, cfg.crop.max_height)
+        depth, color = np.asarray(frame.depth), np.asarray(frame.color)
+        if depth.ndim != 2 or color.shape != (*depth.shape, 3):
+            raise ValueError(f"frame depth (H, W) and color (H, W, 3) must match, got {depth.shape}, {color.shape}")
+        if np.shape(frame.T_W_C) != (4, 4):
+            raise ValueError(f"frame T_W_C must be 4x4, got shape {np.shape(frame.T_W_C)}")
+        pre = self._precheck(frame.t, finger_pose, frame.camera_id, frame.index)
+        if pre is not None:
+            return pre
         if not (np.all(np.isfinite(frame.T_W_C)) and np.isfinite(frame.depth_scale)):
-            # corrupt calibration: every point would be NaN; let the checks below refuse the frame
-            n = int(np.count_nonzero(frame.depth))
-            points, colors, n_valid = np.full((n, 3), np.nan), np.zeros((n, 3), np.uint8), n
-        else:
-            points, colors, n_valid = self._rays.points(frame, z_range)
-        return self._process(points, colors, frame.t, finger_pose, frame.camera_id, frame.index, n_valid)
+            return self._rejected("non_finite", frame.t, frame.camera_id, frame.index, int(np.count_nonzero(depth)))
+        clay, markers, n_valid = self._split_frame(frame)
+        if n_valid == 0:
+            return self._rejected("empty", frame.t, frame.camera_id, frame.index, 0)
+        return self._process(clay, markers, frame.t, finger_pose, frame.camera_id, frame.index, n_valid)
 
     def process_points(
         self,
@@ -116,61 +157,59 @@ class Perception:
         index: int = 0,
     ) -> FrameResult:
         """The same on an already back-projected coloured cloud: (N, 3) points in W, (N, 3) uint8."""
-        return self._process(points, colors, t, finger_pose, camera_id, index, None)
-
-    def _process(
-        self,
-        points: np.ndarray,
-        colors: np.ndarray,
-        t: float,
-        finger_pose: Pose | None,
-        camera_id: str,
-        index: int,
-        n_valid: int | None,
-    ) -> FrameResult:
-        if finger_pose is not None and not isinstance(finger_pose, Pose):
-            raise ValueError(f"finger_pose must be a Pose or None, got {type(finger_pose).__name__}")
         points = np.asarray(points, dtype=np.float64)
         colors = np.asarray(colors)
         if points.ndim != 2 or points.shape[1] != 3 or colors.shape != points.shape:
             raise ValueError(f"points and colors must both be (N, 3), got {points.shape} and {colors.shape}")
-        self.n_frames += 1
-        n_returns = len(points) if n_valid is None else n_valid
-
-        def rejected(flag: str, n: int = 0) -> FrameResult:
-            self.n_rejected += 1
-            self.merger.note_dropped()
-            return FrameResult(float(t), camera_id, index, None, (), {}, n, _EMPTY, False, (flag,))
-
-        if not np.isfinite(t):
-            return rejected("non_finite")
-        if self.last_t is not None and t < self.last_t:
-            return rejected("out_of_order", n_returns)
-        if n_returns == 0:
-            return rejected("empty")
+        pre = self._precheck(t, finger_pose, camera_id, index)
+        if pre is not None:
+            return pre
+        if len(points) == 0:
+            return self._rejected("empty", t, camera_id, index, 0)
         if not np.all(np.isfinite(points)):
-            return rejected("non_finite", n_returns)
+            return self._rejected("non_finite", t, camera_id, index, len(points))
+        clay, markers = self._split_cloud(points, colors)
+        return self._process(clay, markers, t, finger_pose, camera_id, index, len(points))
 
+    # ------------------------------------------------------------------ the per-frame chain
+    def _rejected(self, flag: str, t: float, camera_id: str, index: int, n: int) -> FrameResult:
+        self.n_frames += 1
+        self.n_rejected += 1
+        self.merger.note_dropped()
+        return FrameResult(float(t), camera_id, index, None, (), {}, n, _EMPTY, False, (flag,))
+
+    def _precheck(self, t: float, finger_pose: Pose | None, camera_id: str, index: int) -> FrameResult | None:
+        if finger_pose is not None and not isinstance(finger_pose, Pose):
+            raise ValueError(f"finger_pose must be a Pose or None, got {type(finger_pose).__name__}")
+        if not np.isfinite(t):
+            return self._rejected("non_finite", t, camera_id, index, 0)
+        if self.last_t is not None and t < self.last_t:
+            return self._rejected("out_of_order", t, camera_id, index, 0)
+        return None
+
+    def _process(
+        self,
+        clay: np.ndarray,
+        markers: dict[str, np.ndarray],
+        t: float,
+        finger_pose: Pose | None,
+        camera_id: str,
+        index: int,
+        n_returns: int,
+    ) -> FrameResult:
         cfg = self.config
-        masks = marker_masks(points, colors, cfg.markers)
-        detections = detect_markers(points, masks, cfg.markers)
+        self.n_frames += 1
+        detections = centroids(markers, cfg.markers)
         est: AngleEstimate = self.tracker.update(detections, float(t))
-        any_marker = np.zeros(len(points), dtype=bool)
-        for m in masks.values():
-            any_marker |= m
-        keep = clay_mask(points, cfg.crop, cfg.finger, finger_pose, exclude=any_marker)
-        clay = points[keep]
+        clay = clay[clay_mask(clay, cfg.crop, cfg.finger, finger_pose)]
         self.last_t = float(t)
         if est.angle is None:
             self.n_rejected += 1
             self.merger.note_dropped()
-            return FrameResult(
-                float(t), camera_id, index, None, (), detections, n_returns, clay, False, est.flags
-            )
+            return FrameResult(float(t), camera_id, index, None, (), detections, n_returns, clay, False, est.flags)
         rev = self.merger.add(rotate_z(clay, -est.angle), est.angle, float(t), camera_id, finger_pose)
         if rev is not None:
             self.last_observation = rev.observation
         return FrameResult(
-            float(t), camera_id, index, est.angle, est.markers, detections, n_returns, clay, True,
-            est.flags, rev,
+            float(t), camera_id, index, est.angle, est.markers, detections, n_returns, clay, True, est.flags, rev
         )

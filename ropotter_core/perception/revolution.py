@@ -123,7 +123,7 @@ class RevolutionMerger:
         out = None
         k = self._revolution_index(angle)
         if self._a0 is not None:
-            turned = k != self._k
+            turned = k > self._k  # a frame a hair behind the boundary (other camera, same instant) stays
             timed_out = t - self._t0 >= self.config.max_window_s
             if turned or timed_out:
                 out = self._emit(complete=turned)
@@ -143,6 +143,15 @@ class RevolutionMerger:
         if self._anchor is None:
             return 0
         return int(np.floor(abs(angle - self._anchor) / TWO_PI + 1e-9))
+
+    def peek(self) -> Revolution | None:
+        """The merge of the window as it stands, without closing it (for previews and benchmarks)."""
+        if self._a0 is None:
+            return None
+        n = self.n_emitted
+        out = self._emit(complete=False)
+        self.n_emitted = n
+        return out
 
     def flush(self) -> Revolution | None:
         """Emit whatever the window holds (flagged incomplete: its revolution has not ended) and clear it."""

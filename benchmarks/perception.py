@@ -1,0 +1,158 @@
+"""`ropotter bench perception`: the perception pipeline on the simulated cell, ours vs references.
+
+One run: the cell turns the clay for a few revolutions with the finger beside the wall (both cameras,
+default noise); every frame goes through perception. Reported:
+
+- ``frame_ms``: median time of one frame through back-projection, marker tracking, cropping,
+  de-rotation and the per-frame voxel reduction (target <= 3);
+- ``merge_ms``: median time to merge a full revolution's window, FPS to 1,024 points and the
+  cross-section (target <= 15);
+- ``fps_ratio_vs_open3d``: our FPS time over Open3D's exact ``farthest_point_down_sample`` on the same
+  input, the merged revolution cloud FPS runs on in the pipeline (target <= 1.0); also on the raw
+  (unreduced) revolution cloud, and the coverage radius of ours over exact FPS's;
+- ``chamfer_ratio_vs_scipy``: our BCD over SciPy ``cKDTree`` queried both directions, 1,024 vs 1,024
+  (target <= 1.2);
+- ``angle_err_deg``: the largest wheel-angle error over all frames, with both markers and with the
+  green marker hidden (target <= 1.0, not a speed target but reported with the rest);
+- ``merged_ucd_mm``: mean UCD from each observation's 1,024 points to the true clay surface.
+
+Timings take the median of interleaved repeats, so load from other processes hits both sides alike.
+``frame_cpu_ms`` and ``merge_cpu_ms`` are the same medians in process CPU time: on a shared,
+overloaded machine the wall-clock targets measure the neighbours, the CPU times measure us.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+TARGETS = {
+    "frame_ms": 3.0,
+    "merge_ms": 15.0,
+    "fps_ratio_vs_open3d": 1.0,
+    "chamfer_ratio_vs_scipy": 1.2,
+    "angle_err_deg": 1.0,
+    "merged_ucd_mm": 1.0,
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--revolutions", type=float, default=3.0, help="wheel turns to simulate per scenario")
+    p.add_argument("--repeats", type=int, default=9, help="timing repeats (median)")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _median_ms(fn, repeats: int) -> tuple[float, float]:
+    """Median wall-clock and process-CPU times (ms) of ``fn``."""
+    ts, cs = [], []
+    for _ in range(repeats):
+        c0, t0 = time.process_time(), time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    return 1e3 * float(np.median(ts)), 1e3 * float(np.median(cs))
+
+
+def _paired(fa, fb, repeats: int) -> tuple[float, float]:
+    """Interleaved medians (ms) of two functions."""
+    ta, tb = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fa()
+        ta.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        fb()
+        tb.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(ta)), 1e3 * float(np.median(tb))
+
+
+def run(args: argparse.Namespace) -> dict:
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    from ropotter_core.eval.chamfer import bcd
+    from ropotter_core.geometry.fps import coverage_radius, farthest_point_sample
+    from ropotter_core.geometry.planar import rotate_z
+    from ropotter_core.perception.accuracy import make_cell, run_cell, side_finger_pose, static_path
+    from ropotter_core.perception.revolution import RevolutionMerger
+
+    # --- accuracy and per-frame cost on the cell: the finger 2 mm beside the wall (in view, removed)
+    cell = make_cell(seed=args.seed)
+    n_ticks = int(np.ceil(args.revolutions / cell.wheel.config.rate_hz / 0.04))
+    rec = run_cell(cell, n_ticks, static_path(side_finger_pose(cell, 0.002)), progress=True)
+    cell_h = make_cell(seed=args.seed + 1)
+    rec_hidden = run_cell(cell_h, n_ticks, static_path(side_finger_pose(cell_h, 0.002)), hide="green", progress=True)
+    frame_ms = 1e3 * float(np.median(rec.frame_s[4:]))
+    frame_cpu_ms = 1e3 * float(np.median(rec.frame_cpu_s[4:]))
+    err = rec.angle_errors_deg()
+    err_h = rec_hidden.angle_errors_deg()
+    ucds = np.concatenate([rec.merged_ucd_mm(), rec_hidden.merged_ucd_mm()])
+
+    # --- merge + FPS on one full revolution, replayed into a fresh buffer
+    rev, _ = rec.revolutions[0]
+    window = [r for r in rec.results if r.accepted and rev.start_t <= r.t <= rev.observation.t]
+    merger = RevolutionMerger()
+    raw = []
+    for r in window:
+        pr = rotate_z(r.clay_points, -r.angle)
+        raw.append(pr)
+        merger.add(pr, r.angle, r.t)
+    merge_ms, merge_cpu_ms = _median_ms(merger.peek, args.repeats)
+    dense = merger.peek().dense_points
+    raw_cloud = np.concatenate(raw)
+
+    def o3d_fps(p):
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+        return lambda: pcd.farthest_point_down_sample(1024)
+
+    ours_ms, o3d_ms = _paired(lambda: farthest_point_sample(dense, 1024), o3d_fps(dense), args.repeats)
+    ours_raw_ms, o3d_raw_ms = _paired(
+        lambda: farthest_point_sample(raw_cloud, 1024), o3d_fps(raw_cloud), max(3, args.repeats // 3)
+    )
+    q = dense[farthest_point_sample(dense, 1024)]
+    exact = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(dense)).farthest_point_down_sample(1024).points)
+    cov_ratio = coverage_radius(dense, q) / coverage_radius(dense, exact)
+
+    # --- Chamfer: ours vs cKDTree both directions, 1,024 vs 1,024
+    a = rev.observation.points
+    b = rec.revolutions[-1][0].observation.points
+
+    def scipy_bcd():
+        da, _ = cKDTree(b).query(a)
+        db, _ = cKDTree(a).query(b)
+        return 0.5 * (da.mean() + db.mean())
+
+    ch_ours, ch_scipy = _paired(lambda: bcd(a, b), scipy_bcd, 5 * args.repeats)
+    assert abs(bcd(a, b) - scipy_bcd()) < 1e-12
+
+    res = {
+        "frame_ms": frame_ms,
+        "merge_ms": merge_ms,
+        "fps_ratio_vs_open3d": ours_ms / o3d_ms,
+        "chamfer_ratio_vs_scipy": ch_ours / ch_scipy,
+        "angle_err_deg": float(max(err.max(), err_h.max())),
+        "merged_ucd_mm": float(ucds.mean()),
+        "frame_cpu_ms": frame_cpu_ms,
+        "merge_cpu_ms": merge_cpu_ms,
+        "fps_ms": ours_ms,
+        "open3d_fps_ms": o3d_ms,
+        "fps_input_points": len(dense),
+        "fps_raw_ratio_vs_open3d": ours_raw_ms / o3d_raw_ms,
+        "fps_raw_input_points": len(raw_cloud),
+        "fps_coverage_ratio_vs_exact": float(cov_ratio),
+        "chamfer_ms": ch_ours,
+        "scipy_chamfer_ms": ch_scipy,
+        "angle_err_deg_both_markers": float(err.max()),
+        "angle_err_deg_green_hidden": float(err_h.max()),
+        "angle_err_deg_mean": float(np.concatenate([err, err_h]).mean()),
+        "frames_without_angle": rec.lost_frames() + rec_hidden.lost_frames(),
+        "merged_ucd_mm_max": float(ucds.max()),
+        "observations": len(ucds),
+        "frames": len(rec.results) + len(rec_hidden.results),
+        "targets": TARGETS,
+    }
+    res["pass"] = {k: bool(res[k] <= v) for k, v in TARGETS.items()}
+    res["all_pass"] = all(res["pass"].values())
+    return res
