@@ -80,6 +80,7 @@ def test_software_device_frames_come_back_aligned_and_stamped():
     # the syncer cannot pair the very first frames (it does not know both streams yet): dropped, flagged
     h = cam.health()
     assert h.incomplete >= 1 and h.frames == len(got) >= 6
+    assert h.timestamp_domain == "hardware_clock" and h.connected
     by_index = {f.index: f for f in sent}
     for f in got:
         src = by_index[f.index]
@@ -275,3 +276,25 @@ def test_two_cameras_come_out_in_time_order_despite_late_delivery():
     assert {i for c, i in got if c == "BBB"} >= set(range(2, 36))  # none lost, pairing aside
     assert {i for c, i in got if c == "AAA"} >= set(range(2, 36))
     src.close()
+
+
+def test_a_device_clock_that_restarts_is_resynchronised_after_a_few_frames():
+    sw, cam = make_camera()
+    got = []
+    for k in range(8):
+        f = scene_frame(k, 5.0 + k * DT)
+        sw.push(f)
+        got += cam.poll(f.t)
+    # firmware reset: the hardware clock and the frame numbers start again from 0
+    after = []
+    for j in range(10):
+        f = scene_frame(100 + j, 5.0 + (8 + j) * DT)
+        sw.push(f, hw_ms=j * 1000.0 / FPS, frame_number=j)
+        after += cam.poll(f.t)
+    h = cam.health()
+    assert any("resynchronised" in p for p in h.problems)
+    n_dropped = cam.config.resync_after - 1
+    assert h.rejected >= n_dropped
+    assert after and after[0].t > got[-1].t
+    assert [f.t for f in after] == sorted(f.t for f in after)
+    assert after[-1].t == pytest.approx(5.0 + 17 * DT, abs=0.01)  # back on the cell's clock

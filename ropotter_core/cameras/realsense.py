@@ -17,6 +17,12 @@ Per camera we keep:
   interpolated or repeated.
 - **Stalls**: a camera that delivers nothing for ``stall_timeout_s`` of cell time is reported, its
   stream closed and reopened (every ``reconnect_interval_s`` until it answers); its clock restarts.
+- **Restarts**: a single stale frame is dropped; ``resync_after`` consecutive frames that all
+  disagree with the past (the device clock or numbering restarted) resynchronise the clock instead
+  of being dropped for ever.
+- Production streams go into a ``frame_queue`` of our own (the pipeline's poll keeps only the newest
+  frameset) with librealsense's global time off, so stamps are the camera's hardware clock; a
+  ``system_time`` domain (no frame metadata) is reported in ``CameraHealth.timestamp_domain``.
 
 ``CameraFrame.T_W_C`` comes from the calibration, so ``frame.to_points()`` gives coloured points in W.
 Colour is requested as RGB8; depth is aligned to the colour camera, so the frame's intrinsics are
@@ -66,6 +72,7 @@ class RealSenseConfig:
     color_exposure_us: float | None = None  # None: auto exposure; shorter against motion blur
     depth_exposure_us: float | None = None
     stall_timeout_s: float = 1.0
+    resync_after: int = 5  # this many consecutive frames rejected for time/number: resynchronise
     reconnect_interval_s: float = 2.0
     clock: ClockConfig = field(default_factory=ClockConfig)
 
@@ -74,6 +81,8 @@ class RealSenseConfig:
             v = getattr(self, name)
             if not isinstance(v, int | np.integer) or v <= 0:
                 raise ValueError(f"realsense {name} must be a positive integer, got {v!r}")
+        if not isinstance(self.resync_after, int) or self.resync_after < 2:
+            raise ValueError(f"realsense resync_after must be an integer >= 2, got {self.resync_after!r}")
         for name in ("depth_units", "stall_timeout_s", "reconnect_interval_s"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
@@ -111,6 +120,7 @@ class CameraHealth:
     last_t: float | None
     drift_ppm: float
     problems: tuple[str, ...] = ()
+    timestamp_domain: str = ""  # hardware_clock expected; system_time: no frame metadata (see docs)
 
 
 # --- device discovery and the production opener ----------------------------------------------------
@@ -159,16 +169,24 @@ class PipelineStream:
                 f"camera {serial} cannot stream {config.width}x{config.height} at {config.fps} fps "
                 "(D415 modes: 6/15/30/60/90 fps)"
             )
-        self._profile = self._pipe.start(cfg)
-        dev = self._profile.get_device()
-        self._sensors = {"depth": dev.first_depth_sensor(), "color": dev.first_color_sensor()}
-        depth = self._sensors["depth"]
+        # a queue of our own: the pipeline's poll keeps only the newest frameset, and a control tick
+        # slower than the camera would lose frames silently; here overflow shows as frame-number gaps
+        self._queue = rs.frame_queue(8, keep_frames=True)
+        dev = cfg.resolve(rs.pipeline_wrapper(self._pipe)).get_device()
+        for sensor in dev.query_sensors():
+            # raw hardware clock stamps (ClockSync maps them), not librealsense's host-aligned ones
+            if sensor.supports(rs.option.global_time_enabled):
+                sensor.set_option(rs.option.global_time_enabled, 0.0)
+        depth = dev.first_depth_sensor()
         if depth.supports(rs.option.depth_units):
             depth.set_option(rs.option.depth_units, config.depth_units)
+        self._profile = self._pipe.start(cfg, self._queue)
+        dev = self._profile.get_device()
+        self._sensors = {"depth": dev.first_depth_sensor(), "color": dev.first_color_sensor()}
 
     def poll(self) -> Any | None:
-        fs = self._pipe.poll_for_frames()
-        return fs if fs else None
+        f = self._queue.poll_for_frame()
+        return f.as_frameset() if f and f.is_frameset() else (f if f else None)
 
     def sensors(self) -> dict[str, Any]:
         return self._sensors
@@ -198,6 +216,7 @@ class AlignedFrameset:
     intrinsics: CameraIntrinsics
     hw_ms: float
     frame_number: int
+    domain: str = "hardware_clock"  # librealsense's timestamp domain of hw_ms
 
 
 class IncompleteFrameset(ValueError):
@@ -232,6 +251,7 @@ def frameset_to_arrays(frameset: Any, align: Any) -> AlignedFrameset:
         intrinsics=K,
         hw_ms=float(c.get_timestamp()),
         frame_number=int(c.get_frame_number()),
+        domain=str(c.get_frame_timestamp_domain().name),
     )
 
 
@@ -261,6 +281,8 @@ class RealSenseCamera:
         self._problems: deque[str] = deque(maxlen=50)
         self._frames = self._missing = self._incomplete = self._rejected = self._reconnects = 0
         self._last_number: int | None = None
+        self._reject_run = 0
+        self._domain = ""
         self._last_frame_recv: float | None = None
         self._last_t: float | None = None
         self._opened_at: float | None = None
@@ -273,6 +295,7 @@ class RealSenseCamera:
         self._apply_exposure()
         self.clock.reset()
         self._last_number = None
+        self._reject_run = 0
         self._opened_at = t
         self._last_frame_recv = None
 
@@ -371,14 +394,29 @@ class RealSenseCamera:
             self._incomplete += 1
             self._report(f"incomplete frameset dropped: {e}")
             return None
+        if a.domain != self._domain:
+            if a.domain != "hardware_clock":
+                self._report(
+                    f"camera {self.serial}: timestamps in {a.domain}, not hardware_clock (frame metadata "
+                    "off?); host arrival jitter enters the frame times"
+                )
+            self._domain = a.domain
         hw_s = a.hw_ms / 1000.0
         why = self.clock.check(hw_s)
         if not why and self._last_number is not None and a.frame_number <= self._last_number:
             why = f"frame number {a.frame_number} after {self._last_number}"
         if why:
-            self._rejected += 1
-            self._report(f"frame {a.frame_number} dropped: {why}")
-            return None
+            self._reject_run += int(np.isfinite(hw_s))
+            if self._reject_run < self.config.resync_after or not np.isfinite(hw_s):
+                self._rejected += 1
+                self._report(f"frame {a.frame_number} dropped: {why}")
+                return None
+            # a run of consistent frames that all disagree with the past: the device clock or
+            # numbering restarted (firmware reset, wrap) rather than stale frames; start over
+            self._report(f"camera {self.serial}: clock/numbering restarted ({why}); resynchronised")
+            self.clock.reset()
+            self._last_number = None
+        self._reject_run = 0
         if self._last_number is not None and a.frame_number > self._last_number + 1:
             gap = a.frame_number - self._last_number - 1
             self._missing += gap
@@ -439,6 +477,7 @@ class RealSenseCamera:
             last_t=self._last_t,
             drift_ppm=self.clock.drift * 1e6,
             problems=tuple(self._problems),
+            timestamp_domain=self._domain,
         )
 
 
