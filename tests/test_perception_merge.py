@@ -157,3 +157,18 @@ def test_ray_cache_matches_camera_frame_to_points():
     sel = (ref_p[:, 2] > 0.0) & (ref_p[:, 2] < 0.2)
     np.testing.assert_allclose(p2, ref_p[sel], atol=1e-12)
     assert n2 == n and len(p2) < n
+
+
+def test_crop_finger_test_equals_finger_geometry_contains():
+    from ropotter_core.perception.crop import CropConfig, clay_mask
+    from ropotter_core.types import FingerGeometry
+
+    rng = np.random.default_rng(12)
+    pts = rng.uniform([-0.1, -0.1, 0.0], [0.1, 0.1, 0.2], (20000, 3))
+    fg = FingerGeometry()
+    pose = Pose.from_rotation(np.array([0.04, 0.01, 0.03]), Rotation.from_euler("xy", [0.4, -0.2]))
+    cfg = CropConfig()
+    keep = clay_mask(pts, cfg, fg, pose)
+    base = clay_mask(pts, cfg)
+    np.testing.assert_array_equal(keep, base & ~fg.contains(pts, pose, margin=cfg.finger_margin))
+    assert (base & ~keep).sum() > 50

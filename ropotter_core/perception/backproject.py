@@ -18,6 +18,7 @@ class RayCache:
 
     def __init__(self, max_cameras: int = 8) -> None:
         self._rays: dict[str, tuple[bytes, np.ndarray]] = {}
+        self._rz32: dict[str, np.ndarray] = {}
         self.max_cameras = max_cameras
 
     def rays(self, frame: CameraFrame) -> np.ndarray:
@@ -34,6 +35,7 @@ class RayCache:
         if len(self._rays) >= self.max_cameras and frame.camera_id not in self._rays:
             self._rays.pop(next(iter(self._rays)))
         self._rays[frame.camera_id] = (key, rays)
+        self._rz32[frame.camera_id] = rays[2].astype(np.float32)
         return rays
 
     def points(
@@ -76,6 +78,21 @@ class RayCache:
         rays = self.rays(frame)
         zw = rays[2, idx] * d + float(frame.T_W_C[2][3])
         return idx, d, zw
+
+    def image_heights(self, frame: CameraFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Whole-image float32 depth (m) and height in W (m), and the mask of pixels with a return.
+
+        Contiguous float32 arithmetic over every pixel is cheaper than gathering the returns first;
+        the caller selects its pixels with one ``flatnonzero`` per selection (0.01 mm resolution
+        at these distances, far below the depth noise).
+        """
+        self.rays(frame)
+        flat = np.asarray(frame.depth).ravel()
+        d = flat.astype(np.float32)
+        d *= np.float32(frame.depth_scale)
+        zw = self._rz32[frame.camera_id] * d
+        zw += np.float32(frame.T_W_C[2][3])
+        return d, zw, flat != 0
 
     def xyz(self, frame: CameraFrame, idx: np.ndarray, d: np.ndarray, zw: np.ndarray) -> np.ndarray:
         """(N, 3) points in W of pixels ``idx`` at depths ``d`` with heights ``zw`` (from ``heights``)."""

@@ -55,7 +55,10 @@ def clay_mask(
         grow = finger.radius + cfg.finger_margin
         lo, hi = np.minimum(a, b) - grow, np.maximum(a, b) + grow
         idx = np.flatnonzero(keep & np.all((points >= lo) & (points <= hi), axis=1))
-        if len(idx):
-            inside = finger.contains(points[idx], finger_pose, margin=cfg.finger_margin)
+        if len(idx):  # FingerGeometry.contains, reusing the segment computed above
+            p = points[idx]
+            ab = b - a
+            s = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
+            inside = np.linalg.norm(p - (a + s[:, None] * ab), axis=1) < grow
             keep[idx[inside]] = False
     return keep

@@ -114,18 +114,18 @@ class Perception:
     def _split_frame(self, frame: CameraFrame) -> tuple[np.ndarray, dict[str, np.ndarray], int]:
         """The same from a depth image, making x, y only for the pixels that can matter."""
         mh, lo, hi = self._z_bounds()
-        idx, d, zw = self._rays.heights(frame)
+        d, zw, valid = self._rays.image_heights(frame)
         col = frame.color.reshape(-1, 3)
-        near = np.flatnonzero(np.abs(zw) < mh)
-        lab = self._colors.labels(np.take(col, idx[near], axis=0))  # take: ~6x faster than col[...]
+        near = np.flatnonzero(valid & (np.abs(zw) < mh))
+        lab = self._colors.labels(np.take(col, near, axis=0))  # take: ~6x faster than col[...]
         markers = {}
         for j, k in enumerate(self._colors.names):
             sel = near[lab == j + 1]
-            markers[k] = self._rays.xyz(frame, idx[sel], d[sel], zw[sel])
-        up = np.flatnonzero((zw > lo) & (zw < hi))
-        up = up[self._colors.labels(np.take(col, idx[up], axis=0)) == 0]
-        clay = self._rays.xyz(frame, idx[up], d[up], zw[up])
-        return clay, markers, len(idx)
+            markers[k] = self._rays.xyz(frame, sel, d[sel], zw[sel])
+        up = np.flatnonzero(valid & (zw > lo) & (zw < hi))
+        up = up[self._colors.labels(np.take(col, up, axis=0)) == 0]
+        clay = self._rays.xyz(frame, up, d[up], zw[up])
+        return clay, markers, int(np.count_nonzero(valid))
 
     # ------------------------------------------------------------------ entry points
     def process(self, frame: CameraFrame, finger_pose: Pose | None) -> FrameResult:
