@@ -298,3 +298,20 @@ def test_a_device_clock_that_restarts_is_resynchronised_after_a_few_frames():
     assert after and after[0].t > got[-1].t
     assert [f.t for f in after] == sorted(f.t for f in after)
     assert after[-1].t == pytest.approx(5.0 + 17 * DT, abs=0.01)  # back on the cell's clock
+
+
+def test_clock_drift_is_tracked_through_the_device():
+    """A camera crystal 300 ppm fast: untracked, frame times would be 6 ms off after 20 s."""
+    sw, cam = make_camera(drift_ppm=300.0)
+    rng = np.random.default_rng(5)
+    err = []
+    small = scene_frame(0, 0.0)
+    for k in range(int(20 * FPS)):
+        t = 50.0 + k * DT
+        sw.push(CameraFrame("sim", small.depth, small.depth_scale, small.color, K, np.eye(4), t, k))
+        for f in cam.poll(t + 0.002 + rng.exponential(0.004)):
+            err.append(f.t - (50.0 + f.index * DT))
+    err = np.array(err)
+    assert len(err) > 480
+    assert np.all(np.abs(err[-100:] - 0.002) < 0.0012)
+    assert cam.health().drift_ppm == pytest.approx(-300, abs=30)

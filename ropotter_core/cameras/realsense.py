@@ -31,6 +31,7 @@ the colour stream's (the D415's colour distortion coefficients are zero, so the 
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -52,6 +53,8 @@ def _rs():
         ) from e
     return rs
 
+
+log = logging.getLogger(__name__)
 
 # librealsense exposure option units: depth (IR) sensor in us, the D415's RGB sensor in 100 us steps
 EXPOSURE_UNIT_US = {"depth": 1.0, "color": 100.0}
@@ -440,7 +443,7 @@ class RealSenseCamera:
     def _stall(self, t: float, why: str) -> None:
         since = self._last_frame_recv if self._last_frame_recv is not None else self._opened_at or t
         self._missing += int(max(0.0, t - since) * self.config.fps)
-        self._report(f"camera {self.serial} stopped delivering ({why}); reconnecting")
+        self._report(f"camera {self.serial} stopped delivering ({why}); reconnecting", warn=True)
         self.close()
         self._dark_from = t
         self._next_retry = -np.inf
@@ -454,16 +457,17 @@ class RealSenseCamera:
             self.open(t)
         except (RuntimeError, ValueError) as e:
             self._stream = None
-            self._report(f"camera {self.serial} reconnect failed: {e}")
+            self._report(f"camera {self.serial} reconnect failed: {e}", warn=True)
             return
         if self._dark_from is not None:  # frames lost while it would not open
             self._missing += int(max(0.0, t - self._dark_from) * self.config.fps)
             self._dark_from = None
         self._reconnects += 1
-        self._report(f"camera {self.serial} reconnected")
+        self._report(f"camera {self.serial} reconnected", warn=True)
 
-    def _report(self, msg: str) -> None:
+    def _report(self, msg: str, warn: bool = False) -> None:
         self._problems.append(msg)
+        (log.warning if warn else log.debug)(msg)
 
     def health(self) -> CameraHealth:
         return CameraHealth(
