@@ -1,0 +1,205 @@
+"""Closed-loop rollout of a trained policy in the simulated cell, headless, on the virtual clock.
+
+One tick: control loop (chunk target due now -> safety -> arm -> clay step -> camera frames) ->
+perception (a merged observation once per revolution) -> [RoPotter-Mesh: estimator step, vertices
+attached to the observation] -> policy. The chunk is handed to the loop only at the first tick after
+planning time + the measured inference time, as the console's worker thread would deliver it, so
+late inference shows up as dropped stale actions and is counted as over budget, not hidden by the
+virtual clock. The result scores the final bowl: outer diameter and height of the simulated clay,
+and the BCD of the last perceived cloud to the demonstrated bowls' last perceived clouds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ropotter_core.data import schema
+from ropotter_core.types import ActionChunk, Observation, Policy
+
+# the paper's goal bowls: (outer diameter, height), m
+TASKS: dict[str, tuple[float, float]] = {"wide": (0.100, 0.060), "tall": (0.070, 0.070)}
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    task: str = "wide"
+    mass_kg: float = 0.25
+    seconds: float = 60.0
+    budget_ms: float = 1000.0 / schema.CONTROL_HZ  # one control tick
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"task must be one of {sorted(TASKS)}, got {self.task!r}")
+        if not (np.isfinite(self.mass_kg) and 0.05 <= self.mass_kg <= 1.0):
+            raise ValueError(f"mass_kg must be within 0.05..1.0 kg, got {self.mass_kg}")
+        if not (np.isfinite(self.seconds) and self.seconds > 0):
+            raise ValueError(f"seconds must be positive, got {self.seconds}")
+        if not (np.isfinite(self.budget_ms) and self.budget_ms > 0):
+            raise ValueError(f"budget_ms must be positive, got {self.budget_ms}")
+
+
+@dataclass(frozen=True)
+class RolloutReport:
+    """What the bowl came out like and how the loop behaved (mm only here, in the report)."""
+
+    task: str
+    mass_kg: float
+    seconds: float
+    outer_diameter_mm: float
+    height_mm: float
+    wall_thickness_mm: float
+    goal_diameter_mm: float
+    goal_height_mm: float
+    bcd_mm_mean: float | None  # to the demonstrated bowls (None without demos)
+    bcd_mm_min: float | None
+    n_demos: int
+    observations: int
+    chunks: int
+    over_budget: int
+    stale_actions_dropped: int
+    inference_ms_median: float | None
+    inference_ms_max: float | None
+    overruns: int
+    safety_notes: dict[str, int] = field(default_factory=dict)
+    final_points: np.ndarray | None = None
+
+    def summary(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("final_points")
+        return d
+
+
+def demonstrated_bowls(path: str | Path) -> list[np.ndarray]:
+    """The last perceived cloud of every episode in a demonstration store (the demonstrated bowls)."""
+    import zarr
+
+    root = zarr.open_group(str(path), mode="r")
+    for k in ("data/point_cloud", "data/obs_fresh", "meta/episode_ends"):
+        if k not in root:
+            raise ValueError(f"demonstrations {path} are missing {k}")
+    fresh = np.asarray(root["data/obs_fresh"][:], bool)
+    ends = np.asarray(root["meta/episode_ends"][:], np.int64)
+    starts = np.concatenate([[0], ends[:-1]])
+    rows = []
+    for s, e in zip(starts, ends, strict=True):
+        f = np.flatnonzero(fresh[s:e])
+        if f.size:
+            rows.append(s + f[-1])
+    if not rows:
+        raise ValueError(f"demonstrations {path} have no observations")
+    return [np.asarray(c, float) for c in root["data/point_cloud"].oindex[np.array(rows)]]
+
+
+def _mesh_vertices(estimator_holder: dict, obs: Observation, finger) -> np.ndarray | None:
+    """RoPotter-Mesh as the console runs it: M0 from the first good section, then one step per observation."""
+    from ropotter_core.estimator.estimator import MeshEstimator
+    from ropotter_core.perception import slab_points
+
+    slab = slab_points(obs.points)[0]
+    est = estimator_holder.get("est")
+    if est is None:
+        try:
+            estimator_holder["est"] = MeshEstimator(slab, finger=finger, t=obs.t)
+        except ValueError:
+            return None  # too few points yet (the first turn): try the next observation
+        return estimator_holder["est"].estimate.vertices
+    return est.step(slab, obs.finger_pose, obs.t).vertices
+
+
+def run_rollout(
+    policy: Policy,
+    cfg: RolloutConfig,
+    demos: list[np.ndarray] | None = None,
+    needs_mesh: bool = False,
+    progress: bool = True,
+) -> RolloutReport:
+    """Roll ``policy`` out for ``cfg.seconds`` of cell time and score the bowl."""
+    from tqdm import tqdm
+
+    from ropotter_core.cell import Cell, CellConfig
+    from ropotter_core.control import ControlLoop
+    from ropotter_core.eval.chamfer import bcd_mm
+    from ropotter_core.perception import Perception, PerceptionConfig
+    from ropotter_core.robot import FR3Kinematics, KinematicSimBackend
+
+    cell_cfg = CellConfig(seed=cfg.seed)
+    cell = Cell(cell_cfg)
+    cell.reset(mass_kg=cfg.mass_kg)
+    kin = FR3Kinematics(finger=cell_cfg.finger)
+    backend = KinematicSimBackend(kin)
+    loop = ControlLoop(backend, cell=cell, rate_hz=schema.CONTROL_HZ, clock="virtual")
+    perception = Perception(PerceptionConfig(finger=kin.finger))
+    if hasattr(policy, "reset"):
+        policy.reset()
+    mesh_state: dict = {}
+    pending: tuple[float, ActionChunk] | None = None
+    last_obs: Observation | None = None
+    n_obs = chunks = over = 0
+    inf_ms: list[float] = []
+    notes: dict[str, int] = {}
+    n_ticks = max(1, round(cfg.seconds * schema.CONTROL_HZ))
+    for _ in tqdm(
+        range(n_ticks),
+        desc=f"rollout {cfg.task} {cfg.mass_kg * 1e3:.0f} g",
+        unit="tick",
+        disable=not progress,
+    ):
+        loop.clock.sleep_until(loop.next_due())
+        now = loop.now
+        if pending is not None and now >= pending[0]:
+            loop.submit_chunk(pending[1])
+            pending = None
+        rec = loop.tick()
+        for r in rec.reasons:
+            key = r.split("(")[0].strip()
+            notes[key] = notes.get(key, 0) + 1
+        if rec.cell is None:
+            continue
+        for frame in rec.cell.frames:
+            obs = perception.process(frame, rec.state.finger_pose).observation
+            if obs is None:
+                continue
+            n_obs += 1
+            if needs_mesh:
+                v = _mesh_vertices(mesh_state, obs, kin.finger)
+                if v is None:
+                    continue
+                obs = dataclasses.replace(obs, mesh_vertices=v)
+            last_obs = obs
+            chunk = policy.act(obs, rec.state.finger_pose, rec.t_actual)
+            chunks += 1
+            inf_ms.append(chunk.inference_ms)
+            if chunk.inference_ms > cfg.budget_ms:
+                over += 1
+            pending = (rec.t_actual + chunk.inference_ms / 1e3, chunk)
+    clay = cell.clay_state()
+    stats = loop.stats()
+    bcds = [bcd_mm(last_obs.points, d) for d in demos] if (demos and last_obs is not None) else []
+    od, h = TASKS[cfg.task]
+    return RolloutReport(
+        task=cfg.task,
+        mass_kg=cfg.mass_kg,
+        seconds=cfg.seconds,
+        outer_diameter_mm=float(clay.outer_diameter) * 1e3,
+        height_mm=float(clay.height) * 1e3,
+        wall_thickness_mm=float(clay.wall_thickness) * 1e3,
+        goal_diameter_mm=od * 1e3,
+        goal_height_mm=h * 1e3,
+        bcd_mm_mean=float(np.mean(bcds)) if bcds else None,
+        bcd_mm_min=float(np.min(bcds)) if bcds else None,
+        n_demos=len(demos or []),
+        observations=n_obs,
+        chunks=chunks,
+        over_budget=over,
+        stale_actions_dropped=int(stats.stale_actions_dropped),
+        inference_ms_median=float(np.median(inf_ms)) if inf_ms else None,
+        inference_ms_max=float(np.max(inf_ms)) if inf_ms else None,
+        overruns=int(stats.overruns),
+        safety_notes=notes,
+        final_points=None if last_obs is None else last_obs.points,
+    )

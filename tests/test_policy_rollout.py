@@ -1,0 +1,117 @@
+"""Closed loop in the real simulated cell (cell, kinematic FR3, safety, perception, control loop)
+with a tiny policy trained on a SYNTHETIC store; and the `ropotter train / rollout / bench` commands."""
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from ropotter_core.policy.inference import DiffusionPolicy
+from ropotter_core.policy.rollout import RolloutConfig, demonstrated_bowls, run_rollout
+from ropotter_core.policy.synthetic import write_synthetic_dataset
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("d") / "syn.zarr", n_episodes=2, ticks_per_episode=32
+    )
+
+
+def _train_cli(store, out, encoder, capsys):
+    rc = main(
+        ["train", "--data", str(store), "--encoder", encoder, "--out", str(out), "--steps", "3",
+         "--batch-size", "4", "--down-dims", "16,32", "--warmup-steps", "1", "--no-progress", "--json"]
+    )  # fmt: skip
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["encoder"] == encoder and summary["steps"] == 3
+    return out / "policy.pt"
+
+
+def test_train_command_then_closed_loop_rollout(store, tmp_path, capsys):
+    ckpt = _train_cli(store, tmp_path / "run", "2d", capsys)
+    assert (tmp_path / "run" / "loss.png").stat().st_size > 0
+    pol = DiffusionPolicy.from_checkpoint(ckpt, seed=0)
+    calls = []
+    act = pol.act
+    pol.act = lambda obs, pose, t: calls.append(t) or act(obs, pose, t)
+    rep = run_rollout(
+        pol,
+        RolloutConfig(task="wide", mass_kg=0.25, seconds=1.2),
+        demos=demonstrated_bowls(store),
+        progress=False,
+    )
+    assert rep.observations >= 1 and rep.chunks == len(calls) >= 1  # re-planned on each new observation
+    assert rep.n_demos == 2 and rep.bcd_mm_mean is not None and np.isfinite(rep.bcd_mm_mean)
+    assert 0 < rep.outer_diameter_mm < 300 and 0 < rep.height_mm < 200
+    assert rep.over_budget <= rep.chunks and rep.inference_ms_median > 0
+
+
+def test_rollout_command_and_its_bad_input(store, tmp_path, capsys):
+    ckpt = _train_cli(store, tmp_path / "run", "2d", capsys)
+    rc = main(
+        [
+            "rollout",
+            "--policy",
+            str(ckpt),
+            "--task",
+            "tall",
+            "--mass",
+            "300",
+            "--seconds",
+            "0.8",
+            "--no-progress",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for k in (
+        "outer_diameter_mm",
+        "height_mm",
+        "bcd_mm_mean",
+        "chunks",
+        "over_budget",
+        "stale_actions_dropped",
+    ):
+        assert k in out
+    assert out["task"] == "tall" and out["mass_kg"] == pytest.approx(0.3)
+    assert main(["rollout", "--policy", str(tmp_path / "none.pt"), "--json"]) == 2
+    assert main(["rollout", "--policy", str(ckpt), "--mass", "5", "--json"]) == 2
+    assert "mass_kg" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="task"):
+        RolloutConfig(task="vase")
+
+
+def test_bench_policy_command_reports_each_encoder(capsys):
+    rc = main(
+        [
+            "bench",
+            "policy",
+            "--json",
+            "--reps",
+            "1",
+            "--train-steps",
+            "1",
+            "--batch-size",
+            "4",
+            "--encoders",
+            "2d",
+            "--no-reference",
+        ]
+    )
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    e = out["2d"]
+    assert e["inference_ms"] > 0 and e["params"] > 1e5 and e["train_samples_per_s"] > 0
+    assert out["ddim_steps"] == 10 and out["threads"] == 2
+
+
+@pytest.mark.slow
+def test_mesh_policy_rollout_runs_the_estimator(store, tmp_path, capsys):
+    ckpt = _train_cli(store, tmp_path / "run", "mesh", capsys)
+    pol = DiffusionPolicy.from_checkpoint(ckpt, seed=0)
+    rep = run_rollout(pol, RolloutConfig(seconds=2.0), needs_mesh=True, progress=False)
+    assert rep.chunks >= 1
