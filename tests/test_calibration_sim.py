@@ -89,3 +89,12 @@ def test_calibrate_command_realsense_without_cameras_lists_devices(tmp_path, cap
     err = capsys.readouterr().err
     assert "no RealSense camera connected (devices found: none)" in err
     assert not out.exists()
+
+
+def test_core_runs_without_pyrealsense2(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # as on an install without the [hw] extra
+    assert len(make_camera_source("sim", "top").frames(0.05)) == 1
+    with pytest.raises(ImportError, match=r"pip install 'ropotter\[hw\]'"):
+        make_camera_source("realsense", "123")
