@@ -65,6 +65,8 @@ def test_bad_frames_are_flagged_and_never_reach_the_buffer():
     pts, col = wheel_cloud(0.5, rng)
     older = perc.process_points(pts, col, 0.01, None, "side")
     assert older.flags == ("out_of_order",) and not older.accepted
+    again = perc.process_points(pts, col, perc.last_t, None, "top")
+    assert again.flags == ("duplicate",) and not again.accepted
     empty = perc.process_points(np.empty((0, 3)), np.empty((0, 3), np.uint8), 0.2, None)
     assert empty.flags == ("empty",)
     nanpts = pts.copy()
@@ -172,3 +174,20 @@ def test_crop_finger_test_equals_finger_geometry_contains():
     base = clay_mask(pts, cfg)
     np.testing.assert_array_equal(keep, base & ~fg.contains(pts, pose, margin=cfg.finger_margin))
     assert (base & ~keep).sum() > 50
+
+
+def test_stopped_wheel_still_emits_flagged_observations():
+    perc = Perception()  # expects 3 rev/s; the wheel stands still
+    res = feed(perc, 30, rate_hz=0.0)
+    assert all(r.accepted for r in res)
+    assert abs(res[-1].angle) < np.radians(1.0) and abs(perc.tracker.rate) < 0.5
+    obs = [r.observation for r in res if r.observation is not None]
+    assert len(obs) == 1 and "incomplete_revolution" in obs[0].flags  # after max_window_s = 1 s
+
+
+def test_same_frames_give_the_same_observation():
+    a = [r.observation for r in feed(Perception(), 12, seed=3) if r.observation is not None]
+    b = [r.observation for r in feed(Perception(), 12, seed=3) if r.observation is not None]
+    assert len(a) == len(b) == 1
+    np.testing.assert_array_equal(a[0].points, b[0].points)
+    np.testing.assert_array_equal(a[0].cross_section, b[0].cross_section)

@@ -7,7 +7,7 @@ revolution buffer; when the wheel has turned once since the window opened, the b
 Observation (1,024 FPS points, the RoPotter-2D cross-section, coverage, point count, flags).
 
 Bad frames never touch the buffer: a frame older than the newest accepted one (``out_of_order``),
-one with no depth returns (``empty``), NaN or infinite points or timestamp (``non_finite``), or no
+a second frame of one camera at the same time (``duplicate``), one with no depth returns (``empty``), NaN or infinite points or timestamp (``non_finite``), or no
 visible marker (``markers_lost``: no angle is invented, its points are not merged) comes back as a
 flagged FrameResult with ``accepted`` False. Wrong types (not a CameraFrame, a finger pose that is not
 a Pose) are programming errors and raise ValueError.
@@ -87,6 +87,7 @@ class Perception:
         self.tracker = WheelAngleTracker(self.config.expected_rate_hz, accel_noise=self.config.accel_noise)
         self.merger = RevolutionMerger(self.config.revolution)
         self.last_t: float | None = None
+        self._camera_t: dict[str, float] = {}
         self.last_observation: Observation | None = None
         self.n_frames = 0
         self.n_rejected = 0
@@ -185,6 +186,8 @@ class Perception:
             return self._rejected("non_finite", t, camera_id, index, 0)
         if self.last_t is not None and t < self.last_t:
             return self._rejected("out_of_order", t, camera_id, index, 0)
+        if camera_id and t <= self._camera_t.get(camera_id, -np.inf):  # the same camera twice at one time
+            return self._rejected("duplicate", t, camera_id, index, 0)
         return None
 
     def _process(
@@ -203,6 +206,8 @@ class Perception:
         est: AngleEstimate = self.tracker.update(detections, float(t))
         clay = clay[clay_mask(clay, cfg.crop, cfg.finger, finger_pose)]
         self.last_t = float(t)
+        if camera_id:
+            self._camera_t[camera_id] = float(t)
         if est.angle is None:
             self.n_rejected += 1
             self.merger.note_dropped()
