@@ -1,14 +1,24 @@
 """Episode dataset schema: the contract between the recorder, replay, training and evaluation.
 
-Store: zarr in the DP3 / Diffusion Policy ReplayBuffer layout, so their tooling opens it:
+Store: zarr v3 in the DP3 / Diffusion Policy ReplayBuffer layout, so their tooling opens it:
 ``data/<key>`` arrays concatenated over episodes along axis 0 and ``meta/episode_ends`` (int64, the
 exclusive end row of each episode). Rows of ``data/`` are control ticks (25 Hz). Observation fields
 hold the latest merged observation at that tick; ``obs_fresh`` marks the ticks where a new one
 arrived (about once per wheel revolution), which are the policy's training samples: the observation
 at a fresh tick and the actions of the next ``ACTION_HORIZON`` ticks.
 
-Streams at other rates (raw camera frames, merged observations) live in their own groups with their
-own ``*_episode_ends``; the recorder documents them. Metadata is in the root attributes.
+Streams at their own rates, each with its own timestamps:
+
+* ``obs/<key>`` (``OBS_KEYS``): every merged observation (about 3 Hz), concatenated over episodes,
+  with ``meta/obs_episode_ends``; ``data/obs_row`` points from a tick to the latest one (-1: none yet).
+* ``frames/episode_<k>/<camera>/<key>`` (``FRAME_KEYS``): raw camera frames (depth uint16, colour
+  uint8, zstd-compressed, one frame per chunk), one group per episode so a take is committed or
+  discarded by moving or deleting one folder, never by copying gigabytes. Camera intrinsics and
+  depth scale are in that camera group's attributes. Absent when recording ran with frames off.
+
+Metadata: root attributes ``schema_version``, ``layout``, ``episodes`` (one dict per episode with
+``EPISODE_FIELDS``) and ``labels`` (one success label per episode, the console's session list reads it).
+A reader refuses a store whose ``schema_version`` is newer than ``SCHEMA_VERSION``.
 """
 
 SCHEMA_VERSION = 1
@@ -36,4 +46,63 @@ TICK_KEYS: dict[str, tuple[tuple[int, ...], str]] = {
     "mesh_mask": ((MESH_SIZE,), "bool"),
 }
 
+# data/<key> written by the recorder in addition to TICK_KEYS (readers of TICK_KEYS ignore them)
+EXTRA_TICK_KEYS: dict[str, tuple[tuple[int, ...], str]] = {
+    "t_scheduled": ((), "float64"),  # the tick's slot on the loop's schedule, s
+    "ee_pose": ((7,), "float64"),  # measured finger pose: position (3, m) + quaternion wxyz (4)
+    "joint_dq": ((7,), "float32"),  # rad/s (0 where the backend does not report it)
+    "action_pose": ((7,), "float64"),  # commanded target pose, position + quaternion wxyz
+    "action_valid": ((), "bool"),  # False: nothing was commanded this tick (held, e-stop, silent input)
+    "source": ((), "int8"),  # index into INPUT_SOURCES of the commanding input, -1 none
+    "overrun": ((), "bool"),  # the tick started late or after missed slots
+    "obs_row": ((), "int64"),  # row in obs/ of the latest observation, -1 none yet
+    "wheel_angle_valid": ((), "bool"),  # False until perception has measured an angle
+    "gt_outer_diameter": ((), "float32"),  # simulator ground truth (m), NaN on hardware: evaluation only
+    "gt_height": ((), "float32"),
+}
+
+ALL_TICK_KEYS: dict[str, tuple[tuple[int, ...], str]] = {**TICK_KEYS, **EXTRA_TICK_KEYS}
+
+# obs/<key>: one row per merged observation
+OBS_KEYS: dict[str, tuple[tuple[int, ...], str]] = {
+    "t": ((), "float64"),
+    "tick": ((), "int64"),  # episode-relative tick index at which it arrived
+    "points": ((N_POINTS, 3), "float32"),
+    "cross_section": ((CS_SIZE, 2), "float32"),
+    "cross_section_mask": ((CS_SIZE,), "bool"),
+    "mesh_vertices": ((MESH_SIZE, 2), "float32"),
+    "mesh_mask": ((MESH_SIZE,), "bool"),
+    "finger_pose": ((7,), "float64"),  # pose the revolution ended with (NaN: none)
+    "coverage": ((), "float32"),
+    "n_raw_points": ((), "int32"),
+    "flags": ((), "uint16"),  # bit i set: OBS_FLAGS[i]
+}
+
+OBS_FLAGS = ("incomplete_revolution", "dropped_frames", "padded", "low_coverage", "mesh_failed",
+             "mesh_truncated", "no_mesh")
+
+# frames/episode_<k>/<camera>/<key>: one row per frame of that camera
+FRAME_KEYS: dict[str, tuple[tuple[int, ...] | None, str]] = {
+    "t": ((), "float64"),
+    "index": ((), "int64"),  # the camera's own frame counter
+    "tick": ((), "int64"),  # episode-relative tick that delivered it
+    "T_W_C": ((4, 4), "float64"),
+    "finger_pose": ((7,), "float64"),  # robot state's finger pose at the frame's time (NaN: none)
+    "depth": (None, "uint16"),  # (H, W), units of depth_scale
+    "color": (None, "uint8"),  # (H, W, 3)
+}
+
+EPISODE_FIELDS = ("index", "task", "mass_kg", "seed", "operator", "source", "label", "flags", "n_ticks",
+                  "n_obs", "duration_s", "rate_hz", "frames", "cameras", "t_start", "recorded_at",
+                  "goal_od_m", "goal_height_m", "final_od_m", "final_height_m", "notes")
+
+LABELS = ("success", "failure", "unknown")
+
 INPUT_SOURCES = ("gamepad", "keyboard", "browser", "expert", "policy")
+
+MIN_RATE_FRACTION = 0.9  # an episode whose control rate fell below this x nominal is flagged
+
+
+def source_code(source: str) -> int:
+    """INPUT_SOURCES index of a source name; -1 for none or an unknown name."""
+    return INPUT_SOURCES.index(source) if source in INPUT_SOURCES else -1

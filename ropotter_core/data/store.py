@@ -1,0 +1,525 @@
+"""The episode store: zarr v3 in the DP3 / Diffusion Policy ReplayBuffer layout plus our streams.
+
+See ``schema`` for the layout. This module owns how episodes get in and out safely:
+
+* An episode being recorded lives in ``staging/`` (its own ``data/``, ``obs/`` and ``frames/``), which
+  the ReplayBuffer readers never look at, so the committed part of the store is consistent at every
+  instant. The recorder flushes staging at least once a second: a process killed mid-episode loses at
+  most that last second.
+* ``commit`` appends staging's ticks and observations to ``data/`` and ``obs/`` (small: a few MB),
+  moves ``staging/frames`` to ``frames/episode_<k>`` with one directory rename (frames are never
+  copied), writes the episode's metadata and finally ``meta/episode_ends``: that last write is the
+  commit point. ``discard`` deletes ``staging/``: nothing of the take is left behind.
+* Opening for writing repairs what a crash can leave: array tails past the last committed episode are
+  cut off, and a leftover ``staging/`` is committed as an episode flagged ``interrupted`` (label
+  ``unknown``) holding every row that was flushed before the crash.
+
+Bad input (not a zarr store, a foreign or newer store, a missing key) raises ``StoreError`` (a
+ValueError) naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ropotter_core.data import schema
+
+LAYOUT = "replay_buffer"
+STAGING = "staging"
+
+
+class StoreError(ValueError):
+    """A store that cannot be used as asked; the message names the file and the key."""
+
+
+def _zarr():
+    import zarr
+
+    return zarr
+
+
+def _data_compressor():
+    from zarr.codecs import ZstdCodec
+
+    return ZstdCodec(level=3)
+
+
+def _frame_compressor(kind: str):
+    from zarr.codecs import BloscCodec
+
+    # depth: bit-shuffled uint16 compresses far better than plain zstd; colour: byte shuffle
+    shuffle = "bitshuffle" if kind == "depth" else "shuffle"
+    return BloscCodec(cname="zstd", clevel=1, shuffle=shuffle)
+
+
+def chunk_rows(shape: tuple[int, ...], target_bytes: int = 1 << 20, itemsize: int = 4) -> int:
+    """Rows per chunk so a chunk holds about ``target_bytes`` (at least 16, at most 4096 rows)."""
+    row = int(np.prod(shape, dtype=np.int64)) * itemsize if shape else itemsize
+    return int(np.clip(target_bytes // max(row, 1), 16, 4096))
+
+
+def _create(group, name: str, row_shape: tuple[int, ...], dtype: str, chunks0: int | None = None, kind: str = ""):
+    chunks = (chunks0 or chunk_rows(row_shape, itemsize=np.dtype(dtype).itemsize), *row_shape)
+    comp = _frame_compressor(kind) if kind else _data_compressor()
+    fill = np.nan if np.dtype(dtype).kind == "f" else 0
+    return group.create_array(name, shape=(0, *row_shape), chunks=chunks, dtype=dtype, compressors=comp,
+                              fill_value=fill)
+
+
+def pose7(pose) -> np.ndarray:
+    """A Pose as position + quaternion wxyz (7,); NaN for None."""
+    if pose is None:
+        return np.full(7, np.nan)
+    return np.concatenate([pose.position, pose.quat_wxyz])
+
+
+@dataclass(frozen=True)
+class EpisodeView:
+    """Where one committed episode lives: tick rows, observation rows, and its metadata."""
+
+    index: int
+    rows: slice
+    obs_rows: slice
+    meta: dict[str, Any]
+
+    @property
+    def n_ticks(self) -> int:
+        return self.rows.stop - self.rows.start
+
+
+class EpisodeStore:
+    """A RoPotter episode store on disk (a directory). ``EpisodeStore.open`` or ``EpisodeStore.create``."""
+
+    def __init__(self, path: Path, root, writable: bool) -> None:
+        self.path = Path(path)
+        self.root = root
+        self.writable = writable
+
+    # ------------------------------------------------------------------ opening
+    @classmethod
+    def create(cls, path: str | Path, force: bool = False) -> EpisodeStore:
+        """A new empty store at ``path``; an existing path is refused unless ``force``."""
+        p = Path(path)
+        if p.exists():
+            if not force:
+                raise FileExistsError(f"{p} already exists (use --force to overwrite)")
+            if p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+        zarr = _zarr()
+        root = zarr.open_group(str(p), mode="w")
+        for k, (shape, dtype) in schema.ALL_TICK_KEYS.items():
+            _create(root, f"data/{k}", shape, dtype)
+        for k, (shape, dtype) in schema.OBS_KEYS.items():
+            _create(root, f"obs/{k}", shape, dtype)
+        root.require_group("frames")
+        for name in ("episode_ends", "obs_episode_ends"):
+            _create(root, f"meta/{name}", (), "int64", chunks0=1024)
+        root.attrs.update({
+            "schema_version": schema.SCHEMA_VERSION,
+            "layout": LAYOUT,
+            "created_by": "ropotter_core.data.store",
+            "created_at": time.time(),
+            "control_hz": schema.CONTROL_HZ,
+            "episodes": [],
+            "labels": [],
+        })
+        return cls(p, root, True)
+
+    @classmethod
+    def open(cls, path: str | Path, mode: str = "r", create: bool = False) -> EpisodeStore:
+        """Open (``mode`` "r" read-only, "a" read-write and repair); ``create`` makes a missing one."""
+        if mode not in ("r", "a"):
+            raise ValueError(f"store mode must be 'r' or 'a', got {mode!r}")
+        p = Path(path)
+        if not p.exists():
+            if create and mode == "a":
+                return cls.create(p)
+            raise FileNotFoundError(f"dataset {p} does not exist")
+        if not (p / "zarr.json").is_file():
+            raise StoreError(f"{p}: not a zarr v3 store (no {p / 'zarr.json'})")
+        zarr = _zarr()
+        try:
+            root = zarr.open_group(str(p), mode="r" if mode == "r" else "r+")
+        except Exception as e:  # zarr raises several types for corrupt metadata
+            raise StoreError(f"{p}: cannot open as a zarr group ({type(e).__name__}: {e})") from None
+        store = cls(p, root, mode == "a")
+        store._check_header()
+        if mode == "a":
+            store.repair()
+        store.validate()
+        return store
+
+    def _check_header(self) -> None:
+        attrs = dict(self.root.attrs)
+        if "schema_version" not in attrs:
+            raise StoreError(
+                f"{self.path}: attribute 'schema_version' missing in {self.path / 'zarr.json'}: "
+                "not a RoPotter episode store (foreign zarr store?)"
+            )
+        v = attrs["schema_version"]
+        if not isinstance(v, int) or v < 1:
+            raise StoreError(f"{self.path}: attribute 'schema_version' is {v!r}, expected a positive integer")
+        if v > schema.SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.path}: attribute 'schema_version' is {v}, newer than this build reads "
+                f"({schema.SCHEMA_VERSION}); update RoPotter to open it"
+            )
+        for key in ("data", "obs", "meta/episode_ends", "meta/obs_episode_ends"):
+            if key not in self.root:
+                raise StoreError(f"{self.path}: key '{key}' missing")
+
+    def _array(self, key: str):
+        try:
+            return self.root[key]
+        except KeyError:
+            raise StoreError(f"{self.path}: key '{key}' missing") from None
+        except Exception as e:
+            raise StoreError(f"{self.path}: key '{key}' unreadable ({type(e).__name__}: {e})") from None
+
+    def _read(self, key: str, sl: slice | None = None) -> np.ndarray:
+        arr = self._array(key)
+        try:
+            return np.asarray(arr[sl] if sl is not None else arr[...])
+        except Exception as e:
+            raise StoreError(f"{self.path}: key '{key}' unreadable ({type(e).__name__}: {e})") from None
+
+    # ------------------------------------------------------------------ what is in it
+    @property
+    def episode_ends(self) -> np.ndarray:
+        return self._read("meta/episode_ends").astype(np.int64)
+
+    @property
+    def obs_episode_ends(self) -> np.ndarray:
+        return self._read("meta/obs_episode_ends").astype(np.int64)
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self._array("meta/episode_ends").shape[0])
+
+    @property
+    def episodes(self) -> list[dict[str, Any]]:
+        return [dict(e) for e in self.root.attrs.get("episodes", [])]
+
+    def tick_keys(self) -> list[str]:
+        return sorted(k for k, _ in self.root["data"].arrays())
+
+    def validate(self) -> None:
+        """StoreError unless the committed part is consistent (lengths, ends, metadata, dtypes)."""
+        ends = self.episode_ends
+        n = int(ends[-1]) if len(ends) else 0
+        if len(ends) and (ends[0] <= 0 or np.any(np.diff(ends) <= 0)):
+            raise StoreError(f"{self.path}: key 'meta/episode_ends' must increase strictly, got {ends[:8].tolist()}")
+        for k in schema.TICK_KEYS:
+            arr = self._array(f"data/{k}")
+            shape, dtype = schema.TICK_KEYS[k]
+            if tuple(arr.shape[1:]) != shape:
+                raise StoreError(f"{self.path}: key 'data/{k}' has rows of shape {arr.shape[1:]}, expected {shape}")
+            if arr.shape[0] < n:  # longer is a crash's leftover tail: readers stop at the last end
+                raise StoreError(f"{self.path}: key 'data/{k}' has {arr.shape[0]} rows, meta/episode_ends says {n}")
+        oends = self.obs_episode_ends
+        if len(oends) != len(ends):
+            raise StoreError(
+                f"{self.path}: key 'meta/obs_episode_ends' has {len(oends)} entries, meta/episode_ends {len(ends)}"
+            )
+        eps = self.root.attrs.get("episodes", [])
+        if len(eps) < len(ends):
+            raise StoreError(f"{self.path}: attribute 'episodes' has {len(eps)} entries for {len(ends)} episodes")
+
+    def episode(self, k: int) -> EpisodeView:
+        n = self.n_episodes
+        if not isinstance(k, int | np.integer) or not (-n <= k < n):
+            raise ValueError(f"episode {k} out of range: {self.path} holds {n} episodes")
+        k = int(k) % n
+        ends, oends = self.episode_ends, self.obs_episode_ends
+        s = int(ends[k - 1]) if k else 0
+        os_ = int(oends[k - 1]) if k else 0
+        return EpisodeView(k, slice(s, int(ends[k])), slice(os_, int(oends[k])), self.episodes[k])
+
+    def read_ticks(self, k: int, keys: list[str] | tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        ep = self.episode(k)
+        keys = keys or self.tick_keys()
+        return {key: self._read(f"data/{key}", ep.rows) for key in keys}
+
+    def read_obs(self, k: int, keys: list[str] | tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        ep = self.episode(k)
+        keys = keys or list(schema.OBS_KEYS)
+        return {key: self._read(f"obs/{key}", ep.obs_rows) for key in keys}
+
+    def frame_cameras(self, k: int) -> list[str]:
+        """Cameras with raw frames in episode k (empty when recorded with frames off)."""
+        g = f"frames/episode_{self.episode(k).index}"
+        if g not in self.root:
+            return []
+        return sorted(name for name, _ in self.root[g].groups())
+
+    def frames_group(self, k: int, camera: str):
+        key = f"frames/episode_{self.episode(k).index}/{camera}"
+        if key not in self.root:
+            raise StoreError(f"{self.path}: key '{key}' missing (episode recorded without frames from {camera!r}?)")
+        return self.root[key]
+
+    def read_frames(self, k: int, camera: str, keys=None, sl: slice | None = None) -> dict[str, np.ndarray]:
+        self.frames_group(k, camera)  # a clear error when the camera has no frames
+        prefix = f"frames/episode_{self.episode(k).index}/{camera}"
+        keys = keys or list(schema.FRAME_KEYS)
+        return {key: self._read(f"{prefix}/{key}", sl) for key in keys}
+
+    def size_bytes(self, sub: str = "") -> int:
+        p = self.path / sub if sub else self.path
+        if not p.exists():
+            return 0
+        return int(sum(f.stat().st_size for f in p.rglob("*") if f.is_file()))
+
+    # ------------------------------------------------------------------ labels
+    def relabel(self, k: int, label: str, note: str = "") -> None:
+        """Set episode k's success label (DROID-style relabelling); the old one is kept in its notes."""
+        self._need_writable()
+        if label not in schema.LABELS:
+            raise ValueError(f"label must be one of {schema.LABELS}, got {label!r}")
+        ep = self.episode(k)
+        eps = self.episodes
+        e = eps[ep.index]
+        hist = list(e.get("notes", []))
+        hist.append({"relabelled_from": e.get("label"), "to": label, "at": time.time(), "note": note})
+        e["label"], e["notes"] = label, hist
+        self.root.attrs.update({"episodes": eps, "labels": [x.get("label", "unknown") for x in eps]})
+
+    # ------------------------------------------------------------------ writing episodes
+    def _need_writable(self) -> None:
+        if not self.writable:
+            raise ValueError(f"{self.path} is open read-only")
+
+    def begin(self, meta: dict[str, Any]) -> StagingEpisode:
+        """Start a new take in ``staging/``; refused while another one is open."""
+        self._need_writable()
+        if STAGING in self.root:
+            raise ValueError(f"{self.path}: an episode is already being recorded (key '{STAGING}' exists)")
+        return StagingEpisode(self, meta)
+
+    def _commit(self, stage: StagingEpisode, meta: dict[str, Any]) -> int:
+        """Append ``stage`` as the next episode (see the module docstring for the crash-safe order)."""
+        k = self.n_episodes
+        ends, oends = self.episode_ends, self.obs_episode_ends
+        n0 = int(ends[-1]) if len(ends) else 0
+        o0 = int(oends[-1]) if len(oends) else 0
+        sg = self.root[STAGING]
+        n_t = stage.committed_rows("data")
+        n_o = stage.committed_rows("obs")
+        for key in schema.ALL_TICK_KEYS:
+            arr = self.root[f"data/{key}"]
+            if arr.shape[0] != n0:
+                arr.resize((n0, *arr.shape[1:]))
+            if n_t:
+                arr.append(np.asarray(sg[f"data/{key}"][:n_t]))
+        for key in schema.OBS_KEYS:
+            arr = self.root[f"obs/{key}"]
+            if arr.shape[0] != o0:
+                arr.resize((o0, *arr.shape[1:]))
+            if n_o:
+                arr.append(np.asarray(sg[f"obs/{key}"][:n_o]))
+        src = self.path / STAGING / "frames"
+        dst = self.path / "frames" / f"episode_{k}"
+        if dst.exists() and src.exists():  # a stale folder from an earlier crash: the take's own wins
+            shutil.rmtree(dst)
+        if src.exists():
+            stage.trim_frames()
+            os.rename(src, dst)
+        eps = self.episodes[:k]
+        meta = {**meta, "index": k, "n_ticks": n_t, "n_obs": n_o}
+        eps.append(_jsonable(meta))
+        self.root.attrs.update({"episodes": eps, "labels": [e.get("label", "unknown") for e in eps]})
+        self.root["meta/obs_episode_ends"].append(np.array([o0 + n_o], dtype=np.int64))
+        self.root["meta/episode_ends"].append(np.array([n0 + n_t], dtype=np.int64))  # the commit point
+        shutil.rmtree(self.path / STAGING)
+        self._reopen()
+        return k
+
+    def _reopen(self) -> None:
+        self.root = _zarr().open_group(str(self.path), mode="r+" if self.writable else "r")
+
+    def repair(self) -> list[str]:
+        """Make the committed part consistent after a crash and recover a leftover take (see module doc)."""
+        self._need_writable()
+        notes: list[str] = []
+        ends = self.episode_ends
+        valid = len(ends)
+        while valid and (ends[valid - 1] <= 0 or (valid > 1 and ends[valid - 1] <= ends[valid - 2])):
+            valid -= 1  # a half-written commit point
+        if valid != len(ends):
+            self.root["meta/episode_ends"].resize((valid,))
+            notes.append(f"dropped {len(ends) - valid} half-written episode end(s)")
+            ends = ends[:valid]
+        oends = self.obs_episode_ends
+        if len(oends) > valid:
+            self.root["meta/obs_episode_ends"].resize((valid,))
+            oends = oends[:valid]
+        if len(oends) < valid:  # crash between the two meta appends: the obs end is recomputable
+            raise StoreError(f"{self.path}: key 'meta/obs_episode_ends' is shorter than meta/episode_ends")
+        n = int(ends[-1]) if valid else 0
+        no = int(oends[-1]) if valid else 0
+        for group, rows, keys in (("data", n, schema.ALL_TICK_KEYS), ("obs", no, schema.OBS_KEYS)):
+            for key in keys:
+                if f"{group}/{key}" not in self.root:
+                    raise StoreError(f"{self.path}: key '{group}/{key}' missing")
+                arr = self.root[f"{group}/{key}"]
+                if arr.shape[0] > rows:
+                    arr.resize((rows, *arr.shape[1:]))
+                    notes.append(f"cut {group}/{key} back to {rows} rows")
+        eps = self.episodes
+        if len(eps) > valid:
+            self.root.attrs.update({"episodes": eps[:valid], "labels": [e.get("label", "unknown") for e in eps[:valid]]})
+        for d in (self.path / "frames").glob("episode_*"):
+            try:
+                idx = int(d.name.split("_", 1)[1])
+            except ValueError:
+                continue
+            if idx >= valid and not (self.path / STAGING).exists():
+                shutil.rmtree(d)
+                notes.append(f"removed orphan frames {d.name}")
+        if (self.path / STAGING).exists():
+            notes += self._recover_staging()
+        if notes:
+            self._reopen()
+        return notes
+
+    def _recover_staging(self) -> list[str]:
+        sp = self.path / STAGING
+        try:
+            meta = json.loads((sp / "zarr.json").read_text()).get("attributes", {}).get("episode", {})
+        except (OSError, ValueError):
+            meta = {}
+        stage = StagingEpisode.reattach(self)
+        if stage is None or stage.committed_rows("data") == 0:
+            shutil.rmtree(sp)
+            return ["removed an empty interrupted take"]
+        meta = dict(meta)
+        flags = list(meta.get("flags", []))
+        if "interrupted" not in flags:
+            flags.append("interrupted")
+        meta.update(flags=flags, label="unknown")
+        t = np.asarray(self.root[f"{STAGING}/data/t"][: stage.committed_rows("data")])
+        meta["duration_s"] = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+        k = self._commit(stage, meta)
+        return [f"recovered an interrupted take as episode {k} ({stage.committed_rows('data')} ticks)"]
+
+
+class StagingEpisode:
+    """The take being recorded, in ``staging/``: appended in blocks, committed or discarded whole."""
+
+    def __init__(self, store: EpisodeStore, meta: dict[str, Any] | None, _attach: bool = False) -> None:
+        self.store = store
+        root = store.root
+        if _attach:
+            self.group = root[STAGING]
+            return
+        self.group = root.require_group(STAGING)
+        for k, (shape, dtype) in schema.ALL_TICK_KEYS.items():
+            _create(self.group, f"data/{k}", shape, dtype)
+        for k, (shape, dtype) in schema.OBS_KEYS.items():
+            _create(self.group, f"obs/{k}", shape, dtype)
+        self.group.attrs.update({"episode": _jsonable(meta or {})})
+        self._frames: dict[str, Any] = {}
+        self.closed = False
+
+    @classmethod
+    def reattach(cls, store: EpisodeStore) -> StagingEpisode | None:
+        if STAGING not in store.root:
+            return None
+        s = cls(store, None, _attach=True)
+        s._frames = {}
+        s.closed = False
+        return s
+
+    # rows every array of a group has (a crash mid-flush leaves some arrays one block longer)
+    def committed_rows(self, group: str) -> int:
+        keys = schema.ALL_TICK_KEYS if group == "data" else schema.OBS_KEYS
+        if f"{group}/t" not in self.group:
+            return 0
+        return int(min(self.group[f"{group}/{k}"].shape[0] for k in keys))
+
+    def append(self, group: str, block: dict[str, np.ndarray]) -> None:
+        """Append a block of rows to ``data`` or ``obs`` (every key of that group, same row count)."""
+        keys = schema.ALL_TICK_KEYS if group == "data" else schema.OBS_KEYS
+        missing = set(keys) - set(block)
+        if missing:
+            raise ValueError(f"staging {group} block is missing keys {sorted(missing)}")
+        n = {len(v) for v in block.values()}
+        if len(n) != 1:
+            raise ValueError(f"staging {group} block has ragged rows: {sorted(n)}")
+        base = self.committed_rows(group)
+        for k in keys:
+            arr = self.group[f"{group}/{k}"]
+            if arr.shape[0] != base:  # heal a crash-shortened sibling before appending
+                arr.resize((base, *arr.shape[1:]))
+            arr.append(np.asarray(block[k], dtype=keys[k][1]))
+
+    def append_frames(self, camera: str, block: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
+        """Append frames of one camera; the depth/colour arrays are made on the camera's first frame."""
+        if camera not in self._frames:
+            g = self.group.require_group(f"frames/{camera}")
+            if "t" not in g:
+                h, w = block["depth"].shape[1:3]
+                for k, (shape, dtype) in schema.FRAME_KEYS.items():
+                    if k == "depth":
+                        _create(g, k, (h, w), dtype, chunks0=1, kind="depth")
+                    elif k == "color":
+                        _create(g, k, (h, w, 3), dtype, chunks0=1, kind="color")
+                    else:
+                        _create(g, k, shape, dtype, chunks0=1024)
+                g.attrs.update(_jsonable(attrs))
+            self._frames[camera] = g
+        g = self._frames[camera]
+        # image arrays first, the small index arrays last: a frame counts once its "t" row exists
+        for k in ("depth", "color", "T_W_C", "finger_pose", "index", "tick", "t"):
+            g[k].append(np.asarray(block[k], dtype=schema.FRAME_KEYS[k][1]))
+
+    def trim_frames(self) -> None:
+        """Cut every camera's arrays to the frames whose ``t`` row was written."""
+        if "frames" not in self.group:
+            return
+        for _, g in self.group["frames"].groups():
+            n = min(g[k].shape[0] for k in schema.FRAME_KEYS if k in g)
+            for k in schema.FRAME_KEYS:
+                if k in g and g[k].shape[0] > n:
+                    g[k].resize((n, *g[k].shape[1:]))
+
+    def commit(self, meta: dict[str, Any]) -> int:
+        if self.closed:
+            raise ValueError("this take was already committed or discarded")
+        self.closed = True
+        return self.store._commit(self, meta)
+
+    def discard(self) -> None:
+        if self.closed:
+            raise ValueError("this take was already committed or discarded")
+        self.closed = True
+        shutil.rmtree(self.store.path / STAGING)
+        self.store._reopen()
+
+
+def _jsonable(x: Any) -> Any:
+    """Plain JSON types for zarr attributes (numpy scalars and arrays, tuples)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.floating | float):
+        v = float(x)
+        return v if np.isfinite(v) else None
+    return x

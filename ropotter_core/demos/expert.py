@@ -1,0 +1,284 @@
+"""The scripted expert: makes a bowl the way the paper's operators did, closed loop on what it perceives.
+
+Strategy (the paper's demonstrations): press down at the centre of the lump to the floor, open it by
+pushing the clay out along the floor, then lift the walls in alternating passes -- from the inside
+(pushing out: the wall thins, rises and widens) and from the outside (pushing in: the wall is drawn
+in towards the goal diameter) -- until the *measured* outer diameter and height reach the goal.
+
+Closed loop on the perceived state only: every decision reads ``measure_observation`` of the latest
+merged observation (1,024 points from the cameras) that began after the last pass ended. The
+simulator's ground truth is never read. The expert is an ``InputSource`` (source ``"expert"``): it
+proposes finger ``PoseTarget``s, and the control loop's safety layer decides what reaches the arm,
+exactly as for the gamepad.
+
+Human-like variation comes from the seed (``ExpertStyle.sample``): speeds, pauses, the working
+azimuth, the opening depth and width, the step per pass and a little hand jitter, so final bowls vary
+by a couple of millimetres and the number of passes differs from take to take.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ropotter_core.session import BOWL_GOALS, ClayMeasure, measure_observation
+from ropotter_core.types import FingerGeometry, Observation, Pose, PoseTarget
+
+# per task: minimum wall (m), floor planning wall (m), inside-pass step scale
+_TASK_PARAMS = {"wide": (0.0045, 0.00325), "tall": (0.0055, 0.0085)}
+
+
+@dataclass(frozen=True)
+class ExpertStyle:
+    """One operator's habits for one take (SI units)."""
+
+    speed: float = 0.07  # m/s along passes
+    press_speed: float = 0.025  # m/s pressing the floor
+    pause_s: float = 0.1  # hover before each pass
+    azimuth: float = 0.0  # rad: where around the wheel the finger works
+    open_back: float = 0.012  # how far short of the planned inner wall the opening stops (m)
+    step: float = 0.0015  # outward step of the inside pass per cycle (m)
+    draw_in: float = 0.003  # how far an outside pass draws the wall in at most (m)
+    jitter: float = 0.0002  # hand tremor, m (std)
+    floor_bias: float = 0.0  # m added to the planned floor thickness
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator) -> ExpertStyle:
+        return cls(
+            speed=float(rng.uniform(0.055, 0.085)),
+            press_speed=float(rng.uniform(0.02, 0.032)),
+            pause_s=float(rng.uniform(0.0, 0.3)),
+            azimuth=float(rng.uniform(-0.25, 0.25)),
+            open_back=float(rng.uniform(0.010, 0.014)),
+            step=float(rng.uniform(0.0011, 0.0019)),
+            draw_in=float(rng.uniform(0.0025, 0.0035)),
+            jitter=float(rng.uniform(0.0001, 0.0003)),
+            floor_bias=float(rng.uniform(-0.001, 0.001)),
+        )
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    task: str = "wide"
+    mass_kg: float = 0.30  # the operator weighs the lump: used to plan the floor, not as feedback
+    density_kg_m3: float = 1900.0
+    tol_od: float = 0.001  # stop when the measured OD is this close ...
+    tol_h: float = 0.0015  # ... and the height no further than this below the goal
+    flag_tol: float = 0.003  # a final bowl further than this from the goal (either measure) is flagged
+    max_passes: int = 20
+    clearance: float = 0.004  # above the measured rim when moving over it (m)
+    settle_revs: float = 1.05  # an observation must start this many revolutions after a pass ended
+    wheel_rate_hz: float = 3.0
+    finger: FingerGeometry = field(default_factory=FingerGeometry)
+
+    def __post_init__(self) -> None:
+        if self.task not in BOWL_GOALS:
+            raise ValueError(f"task must be one of {sorted(BOWL_GOALS)}, got {self.task!r}")
+        if not (np.isfinite(self.mass_kg) and 0.05 <= self.mass_kg <= 1.0):
+            raise ValueError(f"mass_kg must be within 0.05..1.0 kg, got {self.mass_kg}")
+        if self.max_passes < 1:
+            raise ValueError(f"max_passes must be >= 1, got {self.max_passes}")
+
+
+@dataclass(frozen=True)
+class ExpertReport:
+    """How the take went, in the expert's own (perceived) measures; mm only in ``as_dict``."""
+
+    task: str
+    goal_od: float
+    goal_height: float
+    final_od: float | None
+    final_height: float | None
+    passes: int
+    missed: bool
+    phases: tuple[str, ...]
+
+    def as_dict(self) -> dict:
+        def mm(v: float | None) -> float | None:
+            return None if v is None else round(v * 1e3, 2)
+
+        return {"task": self.task, "goal_od_mm": mm(self.goal_od), "goal_height_mm": mm(self.goal_height),
+                "final_od_mm": mm(self.final_od), "final_height_mm": mm(self.final_height),
+                "passes": self.passes, "missed_goal": self.missed}
+
+
+class _Move:
+    def __init__(self, r: float, z: float, speed: float) -> None:
+        self.r, self.z, self.speed = r, z, speed
+
+
+class _Pause:
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+
+
+class _Observe:
+    pass
+
+
+class BowlExpert:
+    """InputSource that makes one bowl per ``reset``; ``done`` once it has stepped back and measured."""
+
+    source = "expert"
+
+    def __init__(self, config: ExpertConfig | None = None, seed: int = 0, style: ExpertStyle | None = None) -> None:
+        self.config = config or ExpertConfig()
+        self.seed = int(seed)
+        self._style_given = style
+        self.reset()
+
+    def reset(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+        self.style = self._style_given or ExpertStyle.sample(self.rng)
+        self._script = self._plan()
+        self._cmd = None
+        self._p: np.ndarray | None = None
+        self._t_last: float | None = None
+        self._pause_until: float | None = None
+        self._observe_after: float | None = None
+        self._latest: ClayMeasure | None = None
+        self._latest_obs_t = -np.inf
+        self._now = 0.0
+        self.measures: list[ClayMeasure] = []
+        self.passes = 0
+        self.phases: list[str] = []
+        self.done = False
+        self.final: ClayMeasure | None = None
+
+    # ------------------------------------------------------------------ InputSource
+    def observe(self, obs: Observation) -> None:
+        """A new merged observation (the session calls this once per wheel revolution)."""
+        try:
+            m = measure_observation(obs)
+        except ValueError:
+            return
+        self._latest = m
+        self._latest_obs_t = float(obs.t)
+        self.measures.append(m)
+
+    def poll(self, current: Pose, t: float) -> PoseTarget | None:
+        if self._p is None:
+            self._p = np.asarray(current.position, dtype=float).copy()
+        dt = 1.0 / 25.0 if self._t_last is None else max(0.0, t - self._t_last)
+        self._t_last = t
+        self._now = t
+        self._advance(dt, t)
+        pos = self._p.copy()
+        if self._cmd is not None and isinstance(self._cmd, _Move):
+            pos[:2] += self.rng.normal(0.0, self.style.jitter, 2)
+        return PoseTarget(Pose(pos), self.source, t)
+
+    # ------------------------------------------------------------------ executing the script
+    def _xyz(self, r: float, z: float) -> np.ndarray:
+        a = self.style.azimuth
+        zmin = self.config.finger.radius + 0.0025
+        return np.array([r * np.cos(a), r * np.sin(a), max(z, zmin)])
+
+    def _next(self) -> None:
+        try:
+            self._cmd = next(self._script)
+        except StopIteration:
+            self._cmd = None
+            self.done = True
+            return
+        if isinstance(self._cmd, _Pause):
+            self._pause_until = self._now + self._cmd.seconds
+        elif isinstance(self._cmd, _Observe):
+            self._observe_after = self._now + self.config.settle_revs / self.config.wheel_rate_hz
+
+    def _advance(self, dt: float, t: float) -> None:
+        budget = dt
+        for _ in range(8):  # finish at most a few short commands per tick
+            if self.done:
+                return
+            if self._cmd is None:
+                self._next()
+                continue
+            c = self._cmd
+            if isinstance(c, _Pause):
+                if t + 1e-9 >= self._pause_until:
+                    self._cmd = None
+                    continue
+                return
+            if isinstance(c, _Observe):
+                if self._latest is not None and self._latest_obs_t >= self._observe_after:
+                    self._cmd = None
+                    continue
+                return
+            target = self._xyz(c.r, c.z)
+            d = target - self._p
+            n = float(np.linalg.norm(d))
+            step = c.speed * budget
+            if n <= step:
+                self._p = target
+                budget -= n / c.speed
+                self._cmd = None
+                if budget <= 1e-6:
+                    return
+                continue
+            self._p = self._p + d * (step / n)
+            return
+
+    # ------------------------------------------------------------------ the plan (closed loop)
+    def _plan(self) -> Generator[object, None, None]:
+        cfg, st = self.config, self.style
+        rho = cfg.finger.radius
+        od, H = BOWL_GOALS[cfg.task]
+        R = od / 2
+        w_min, w_plan = _TASK_PARAMS[cfg.task]
+        V = cfg.mass_kg / cfg.density_kg_m3
+        a = np.pi * (R * R - (R - w_plan) ** 2)
+        f = float(np.clip((V - a * H) / (np.pi * R * R - a) + st.floor_bias, 0.005, 0.022))
+        r_in = float(np.sqrt(max(R * R - (V - np.pi * R * R * f) / (np.pi * (H - f)), (0.4 * R) ** 2)))
+        zf = f + rho
+
+        yield _Observe()
+        m = self._latest
+        self.phases.append("approach")
+        yield _Move(0.0, m.height + rho + cfg.clearance + 0.004, st.speed)
+        yield _Pause(st.pause_s)
+        self.phases.append("open")
+        yield _Move(0.0, zf, st.press_speed)
+        ri = r_in - rho - st.open_back
+        yield _Move(ri, zf, st.press_speed * 1.5)
+        yield _Move(ri, m.height + rho + cfg.clearance, st.speed)
+        for _ in range(cfg.max_passes):
+            yield _Observe()
+            m = self._latest
+            d_od, d_h = m.outer_diameter / 2 - R, m.height - H
+            if abs(d_od) < cfg.tol_od and d_h > -cfg.tol_h:
+                break
+            zc = m.height + rho + cfg.clearance
+            self.passes += 1
+            if d_h < -cfg.tol_h or d_od < -cfg.tol_od:
+                self.phases.append("inside")
+                ri = min(ri + st.step * float(self.rng.uniform(0.8, 1.2)), R - w_min - rho)
+                yield _Move(ri, zc, st.speed)
+                yield _Pause(st.pause_s * 0.5)
+                yield _Move(ri, zf, st.speed)
+                yield _Move(ri, zc, st.speed)
+            if m.outer_diameter / 2 > R + cfg.tol_od:
+                self.phases.append("outside")
+                ro = max(R, m.outer_diameter / 2 - st.draw_in) + rho
+                yield _Move(ro, zc, st.speed)
+                yield _Pause(st.pause_s * 0.5)
+                yield _Move(ro, rho + 0.0025, st.speed)
+                yield _Move(ro, zc, st.speed)
+        self.phases.append("finish")
+        yield _Move(self._p_r(), (self._latest.height if self._latest else 0.08) + rho + 0.02, st.speed)
+        yield _Move(0.0, 0.13, st.speed)
+        yield _Observe()
+        self.final = self._latest
+
+    def _p_r(self) -> float:
+        return float(np.hypot(*self._p[:2])) if self._p is not None else 0.0
+
+    # ------------------------------------------------------------------ the outcome
+    def report(self) -> ExpertReport:
+        od, H = BOWL_GOALS[self.config.task]
+        f = self.final
+        missed = f is None or abs(f.outer_diameter - od) > self.config.flag_tol or abs(f.height - H) > self.config.flag_tol
+        return ExpertReport(self.config.task, od, H, None if f is None else f.outer_diameter,
+                            None if f is None else f.height, self.passes, bool(missed), tuple(self.phases))

@@ -1,0 +1,306 @@
+"""The one headless composition of a tick, shared by demonstrations, replay, rollouts and the console.
+
+One ``Session.tick()``::
+
+    ControlLoop.tick(): input (expert | policy chunk | teleop) -> safety -> backend -> cell step
+      -> camera frames, each processed by perception with the robot state at the frame's own time
+      -> a merged observation once per wheel revolution -> RoPotter-Mesh step (vertices attached)
+      -> the observation to the input source (``observe``) or the policy (a new chunk)
+      -> the recorder (every tick, observation and frame)
+
+The session owns no thread: a headless run calls ``run`` on the virtual clock (as fast as the machine
+allows), the console calls ``tick`` from its loop thread. Whatever drives the arm, every command has
+passed the ControlLoop's safety layer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from ropotter_core.types import CameraFrame, Observation, Pose
+
+BOWL_GOALS: dict[str, tuple[float, float]] = {"wide": (0.100, 0.060), "tall": (0.070, 0.070)}
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """What a session is built from (SI units)."""
+
+    task: str = "wide"
+    mass_kg: float = 0.30
+    seed: int = 0
+    rate_hz: float = 25.0
+    estimator: bool = True  # run RoPotter-Mesh on every observation
+    clock: str = "virtual"  # virtual (headless, fast) | realtime
+    start_position: tuple[float, float, float] = (0.0, 0.0, 0.13)  # finger tip above the wheel centre
+    depth_noise: bool = True
+
+    def __post_init__(self) -> None:
+        if self.task not in BOWL_GOALS:
+            raise ValueError(f"task must be one of {sorted(BOWL_GOALS)}, got {self.task!r}")
+        if not (np.isfinite(self.mass_kg) and 0.05 <= self.mass_kg <= 1.0):
+            raise ValueError(f"mass_kg must be within 0.05..1.0 kg, got {self.mass_kg}")
+        if self.clock not in ("virtual", "realtime"):
+            raise ValueError(f"clock must be 'virtual' or 'realtime', got {self.clock!r}")
+        if not (np.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 1000.0):
+            raise ValueError(f"rate_hz must be in [1, 1000], got {self.rate_hz}")
+
+    @property
+    def goal(self) -> tuple[float, float]:
+        return BOWL_GOALS[self.task]
+
+
+@dataclass(frozen=True)
+class SessionTick:
+    """One tick of the session: the loop's record, the frames it produced, what perception made of them."""
+
+    record: Any  # control.TickRecord
+    frames: tuple[tuple[CameraFrame, Pose | None], ...]
+    results: tuple[Any, ...]  # perception.FrameResult per frame
+    observation: Observation | None  # a new merged observation this tick (mesh attached), else None
+    mesh: Any | None  # estimator.MeshEstimate of that observation
+    wheel_angle: float | None  # latest perceived angle (rad, unwrapped)
+
+
+class StateHistory:
+    """Recent robot states, to give each camera frame the finger pose at the frame's own time."""
+
+    def __init__(self, maxlen: int = 64) -> None:
+        self._t: deque[float] = deque(maxlen=maxlen)
+        self._p: deque[Pose] = deque(maxlen=maxlen)
+
+    def clear(self) -> None:
+        self._t.clear()
+        self._p.clear()
+
+    def add(self, t: float, pose: Pose) -> None:
+        if self._t and t < self._t[-1]:
+            raise ValueError(f"robot state at t={t} is older than the last one ({self._t[-1]})")
+        self._t.append(float(t))
+        self._p.append(pose)
+
+    def pose_at(self, t: float) -> Pose | None:
+        """Interpolated finger pose at t (the nearest end outside the history; None when empty)."""
+        if not self._t:
+            return None
+        ts = np.fromiter(self._t, float)
+        i = int(np.searchsorted(ts, t, side="right"))
+        if i == 0:
+            return self._p[0]
+        if i >= len(ts) or abs(ts[i - 1] - t) < 1e-9:
+            return self._p[i - 1]
+        a, b = self._p[i - 1], self._p[i]
+        f = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
+        rot = Slerp([0.0, 1.0], Rotation.concatenate([a.rotation, b.rotation]))([f])[0]
+        return Pose.from_rotation(a.position + f * (b.position - a.position), rot)
+
+
+class Session:
+    """Cell + arm + safety + control loop + perception + estimator + recorder + an input or policy."""
+
+    def __init__(
+        self,
+        config: SessionConfig | None = None,
+        input_source: Any = None,
+        policy: Any = None,
+        recorder: Any = None,
+        cell: Any = None,
+        backend: Any = None,
+        kinematics: Any = None,
+    ) -> None:
+        from ropotter_core.cell import Cell, CellConfig
+        from ropotter_core.cell.cameras import DepthNoise, default_cameras
+        from ropotter_core.perception import Perception, PerceptionConfig
+        from ropotter_core.robot import FR3Kinematics, KinematicSimBackend
+
+        self.config = config or SessionConfig()
+        c = self.config
+        if cell is None:
+            cams = tuple(default_cameras(noise=DepthNoise(enabled=c.depth_noise)))
+            cell = Cell(CellConfig(cameras=cams, seed=c.seed))
+        self.cell = cell
+        self.finger = cell.config.finger
+        self.kin = kinematics or FR3Kinematics(finger=self.finger)
+        self.backend = backend or KinematicSimBackend(self.kin, velocity_scale=1.0, max_acceleration=20.0)
+        self.perception = Perception(PerceptionConfig(finger=self.finger,
+                                                      expected_rate_hz=cell.config.wheel.rate_hz))
+        self.input = input_source
+        self.policy = policy
+        self.recorder = recorder
+        self.history = StateHistory()
+        self.estimator = None
+        self.last_observation: Observation | None = None
+        self.observations = 0
+        self.on_observation: list[Callable[[Observation], None]] = []
+        self._estimator_failed = ""
+        self.loop = None
+        self.reset()
+
+    # ------------------------------------------------------------------ episode life cycle
+    def reset(self, mass_kg: float | None = None, seed: int | None = None, task: str | None = None) -> None:
+        """A fresh lump, the arm at the start pose, perception and estimator forgotten, a new loop."""
+        from ropotter_core.control import ControlLoop, SafetyLayer
+
+        if mass_kg is not None or seed is not None or task is not None:
+            self.config = dataclasses.replace(
+                self.config,
+                mass_kg=self.config.mass_kg if mass_kg is None else float(mass_kg),
+                seed=self.config.seed if seed is None else int(seed),
+                task=self.config.task if task is None else task,
+            )
+        c = self.config
+        self.cell.reset(mass_kg=c.mass_kg, seed=c.seed)
+        start = Pose(np.asarray(c.start_position, dtype=float))
+        if hasattr(self.backend, "reset"):
+            q = self.kin.ik(start, getattr(self.backend, "q", None)).q
+            self.backend.reset(q)
+        self.perception.reset()
+        self.history.clear()
+        self.estimator = None
+        self.last_observation = None
+        self.observations = 0
+        self._estimator_failed = ""
+        self.loop = ControlLoop(self.backend, cell=self.cell, input_source=self.input,
+                                safety=SafetyLayer(finger=self.finger), rate_hz=c.rate_hz, clock=c.clock)
+        if hasattr(self.input, "reset"):
+            self.input.reset()
+        if hasattr(self.policy, "reset"):
+            self.policy.reset()
+
+    def set_input(self, source: Any) -> None:
+        self.input = source
+        self.loop.set_input(source)
+
+    # ------------------------------------------------------------------ one tick
+    def tick(self) -> SessionTick:
+        rec = self.loop.tick()
+        st = rec.state
+        self.history.add(rec.t_actual, st.finger_pose)
+        ct = rec.cell
+        frames: list[tuple[CameraFrame, Pose | None]] = []
+        results = []
+        new_obs = None
+        mesh = None
+        if ct is not None:
+            for fr in ct.frames:
+                pose = self.history.pose_at(fr.t)
+                frames.append((fr, pose))
+                res = self.perception.process(fr, pose)
+                results.append(res)
+                if res.observation is not None:
+                    new_obs, mesh = self._estimate(res.observation)
+        if new_obs is not None:
+            self._deliver(new_obs, st.finger_pose, rec.t_actual)
+        if self.recorder is not None and getattr(self.recorder, "recording", False):
+            gt = None
+            if ct is not None:
+                gt = (float(ct.clay.outer_diameter), float(ct.clay.height))
+            self.recorder.record(
+                rec.t_actual, st.finger_pose, st.q,
+                rec.command.pose if rec.command is not None else None,
+                source=rec.command.source if rec.command is not None else (rec.source or ""),
+                t_scheduled=rec.t_scheduled, joint_dq=st.dq, overrun=rec.overrun,
+                wheel_angle=self.perception.wheel_angle, observation=new_obs, frames=frames,
+                ground_truth=gt,
+            )
+        return SessionTick(rec, tuple(frames), tuple(results), new_obs, mesh, self.perception.wheel_angle)
+
+    def _estimate(self, obs: Observation) -> tuple[Observation, Any]:
+        """RoPotter-Mesh on a merged observation; the vertices travel with the observation."""
+        self.observations += 1
+        if not self.config.estimator:
+            return obs, None
+        from ropotter_core.estimator.estimator import MeshEstimator
+        from ropotter_core.perception import slab_points
+
+        slab = slab_points(obs.points)[0]
+        est = None
+        if self.estimator is None:
+            try:
+                self.estimator = MeshEstimator(slab, finger=self.finger, t=obs.t)
+                est = self.estimator.estimate
+            except ValueError as e:  # too few section points yet: try at the next revolution
+                self._estimator_failed = str(e)
+        else:
+            est = self.estimator.step(slab, obs.finger_pose, obs.t)
+        if est is None:
+            return obs, None
+        flags = obs.flags + (() if est.ok else ("mesh_failed",))
+        return dataclasses.replace(obs, mesh_vertices=est.vertices, mesh_faces=est.faces, flags=flags), est
+
+    def _deliver(self, obs: Observation, pose: Pose, t: float) -> None:
+        self.last_observation = obs
+        observe = getattr(self.input, "observe", None)
+        if observe is not None:
+            observe(obs)
+        if self.policy is not None:
+            chunk = self.policy.act(obs, pose, t)
+            self.loop.submit_chunk(chunk)
+        for cb in self.on_observation:
+            cb(obs)
+
+    # ------------------------------------------------------------------ running
+    def run(
+        self,
+        n_ticks: int | None = None,
+        seconds: float | None = None,
+        until: Callable[[SessionTick], bool] | None = None,
+        max_seconds: float = 600.0,
+        progress: Any = None,
+    ) -> SessionTick | None:
+        """Tick (sleeping to the schedule on the realtime clock) for n ticks, seconds, or ``until`` true."""
+        if sum(x is not None for x in (n_ticks, seconds, until)) != 1:
+            raise ValueError("give exactly one of n_ticks, seconds or until")
+        n = n_ticks if n_ticks is not None else (
+            round(seconds * self.config.rate_hz) if seconds is not None else round(max_seconds * self.config.rate_hz))
+        if n < 1:
+            raise ValueError(f"the session must run at least one tick, got {n}")
+        last = None
+        for _ in range(n):
+            self.loop.clock.sleep_until(self.loop.next_due())
+            last = self.tick()
+            if progress is not None:
+                progress(last)
+            if until is not None and until(last):
+                break
+        return last
+
+    # ------------------------------------------------------------------ reading
+    def ground_truth(self) -> tuple[float, float]:
+        """The simulated clay's true outer diameter and height (m): for reports, never for control."""
+        s = self.cell.clay_state()
+        return float(s.outer_diameter), float(s.height)
+
+    @property
+    def t(self) -> float:
+        return self.loop.now
+
+
+@dataclass(frozen=True)
+class ClayMeasure:
+    """The bowl as perceived from one merged observation (m)."""
+
+    outer_diameter: float
+    height: float
+    t: float
+    n_points: int
+    extra: dict = field(default_factory=dict)
+
+
+def measure_observation(obs: Observation, q: float = 0.995) -> ClayMeasure:
+    """Outer diameter and height of the clay from a merged cloud (robust high quantiles, not the max).
+
+    The finger is already cropped out by perception; quantiles ignore the odd stray return.
+    """
+    p = np.asarray(obs.points, dtype=float).reshape(-1, 3)
+    if len(p) == 0 or not np.all(np.isfinite(p)):
+        raise ValueError("observation points must be a non-empty finite (N, 3) array")
+    r = np.hypot(p[:, 0], p[:, 1])
+    return ClayMeasure(2.0 * float(np.quantile(r, q)), float(np.quantile(p[:, 2], q)), float(obs.t), len(p))
