@@ -344,6 +344,30 @@ class EpisodeStore:
         self._reopen()
         return k
 
+    def import_episode(self, src: EpisodeStore, k: int, move_frames: bool = False) -> int:
+        """Append episode ``k`` of ``src`` as this store's next episode (frames moved when ``move_frames``,
+        else copied); used to merge the per-worker stores of ``ropotter demos`` in seed order."""
+        self._need_writable()
+        ep = src.episode(k)
+        stage = self.begin(ep.meta)
+        try:
+            stage.append("data", src.read_ticks(k, list(schema.ALL_TICK_KEYS)))
+            if ep.obs_rows.stop > ep.obs_rows.start:
+                stage.append("obs", src.read_obs(k))
+            src_dir = src.path / "frames" / f"episode_{ep.index}"
+            if src_dir.exists():
+                dst_dir = self.path / STAGING / "frames"
+                if move_frames:
+                    os.rename(src_dir, dst_dir)
+                else:
+                    shutil.copytree(src_dir, dst_dir)
+            meta = {key: v for key, v in ep.meta.items() if key not in ("index", "n_ticks", "n_obs")}
+            return stage.commit(meta)
+        except BaseException:
+            if not stage.closed:
+                stage.discard()
+            raise
+
     def _reopen(self) -> None:
         self.root = _zarr().open_group(str(self.path), mode="r+" if self.writable else "r")
 

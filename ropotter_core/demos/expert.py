@@ -244,9 +244,14 @@ class BowlExpert:
         ri = r_in - rho - st.open_back
         yield _Move(ri, zf, st.press_speed * 1.5)
         yield _Move(ri, m.height + rho + cfg.clearance, st.speed)
+        yield _Observe()
+        m = self._latest
         for _ in range(cfg.max_passes):
             yield _Observe()
-            m = self._latest
+            prev, m = m, self._latest
+            if m.outer_diameter < prev.outer_diameter - 0.008 or m.height < prev.height - 0.008:
+                self.phases.append("slumped")  # the wall folded: a potter would start over
+                break
             d_od, d_h = m.outer_diameter / 2 - R, m.height - H
             if abs(d_od) < cfg.tol_od and d_h > -cfg.tol_h:
                 break
@@ -279,6 +284,6 @@ class BowlExpert:
     def report(self) -> ExpertReport:
         od, H = BOWL_GOALS[self.config.task]
         f = self.final
-        missed = f is None or abs(f.outer_diameter - od) > self.config.flag_tol or abs(f.height - H) > self.config.flag_tol
+        missed = "slumped" in self.phases or f is None or abs(f.outer_diameter - od) > self.config.flag_tol or abs(f.height - H) > self.config.flag_tol
         return ExpertReport(self.config.task, od, H, None if f is None else f.outer_diameter,
                             None if f is None else f.height, self.passes, bool(missed), tuple(self.phases))

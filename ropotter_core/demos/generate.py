@@ -1,0 +1,189 @@
+"""Demonstration generation: N expert bowls into one episode store, on every core, deterministic by seed.
+
+Demo i gets seed ``seed + i`` and a clay mass drawn from that seed (``mass ± jitter``, uniform). Each
+demo runs in a fresh ``Session`` (new lump, cameras and noise from its own seed), so its content
+depends on its seed alone, never on which worker ran it or what that worker ran before. Workers write
+their own part stores; the parts are merged into the output in demo order (frames are moved, not
+copied), so the result is the same for 1 or 2 workers.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ropotter_core.data.recorder import Recorder
+from ropotter_core.data.store import EpisodeStore
+from ropotter_core.demos.expert import BowlExpert, ExpertConfig
+from ropotter_core.session import BOWL_GOALS, Session, SessionConfig
+
+
+@dataclass(frozen=True)
+class DemoSpec:
+    index: int
+    task: str
+    mass_kg: float
+    seed: int
+
+
+def plan_demos(task: str, n: int, mass_kg: float, mass_jitter_kg: float = 0.0, seed: int = 0) -> list[DemoSpec]:
+    """The demos to make; ValueError on a bad task, count or mass."""
+    if task not in BOWL_GOALS:
+        raise ValueError(f"task must be one of {sorted(BOWL_GOALS)}, got {task!r}")
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if not (np.isfinite(mass_kg) and np.isfinite(mass_jitter_kg) and mass_jitter_kg >= 0):
+        raise ValueError(f"mass and mass jitter must be finite (jitter >= 0), got {mass_kg}, {mass_jitter_kg}")
+    lo, hi = mass_kg - mass_jitter_kg, mass_kg + mass_jitter_kg
+    if lo < 0.1 or hi > 0.6:
+        raise ValueError(f"clay mass range {lo * 1e3:.0f}..{hi * 1e3:.0f} g is outside 100..600 g")
+    out = []
+    for i in range(n):
+        rng = np.random.default_rng([seed + i, 7])
+        m = float(mass_kg + rng.uniform(-mass_jitter_kg, mass_jitter_kg)) if mass_jitter_kg > 0 else float(mass_kg)
+        out.append(DemoSpec(i, task, round(m, 6), seed + i))
+    return out
+
+
+def run_demo(spec: DemoSpec, recorder: Recorder, kinematics: Any = None, max_seconds: float = 180.0) -> dict:
+    """One expert bowl, recorded as one episode. Returns what happened (perceived and true, mm)."""
+    expert = BowlExpert(ExpertConfig(task=spec.task, mass_kg=spec.mass_kg), seed=spec.seed)
+    session = Session(SessionConfig(task=spec.task, mass_kg=spec.mass_kg, seed=spec.seed),
+                      input_source=expert, recorder=recorder, kinematics=kinematics)
+    goal = BOWL_GOALS[spec.task]
+    recorder.start(spec.task, spec.mass_kg, seed=spec.seed, operator="scripted-expert", source="expert", goal=goal,
+                   extra={"style": asdict(expert.style), "demo_index": spec.index})
+    t0 = time.perf_counter()
+    session.run(until=lambda _: expert.done, max_seconds=max_seconds)
+    wall = time.perf_counter() - t0
+    rep = expert.report()
+    gt_od, gt_h = session.ground_truth()
+    flags = []
+    if rep.missed:
+        flags.append("missed_goal")
+    if not expert.done:
+        flags.append("timed_out")
+    if session.cell.clay_state().collapsed:
+        flags.append("gt_collapsed")
+    info = recorder.stop(
+        label="failure" if flags else "success", flags=tuple(flags), final_od_m=rep.final_od,
+        final_height_m=rep.final_height, passes=rep.passes, phases=list(rep.phases), gt_final_od_m=gt_od,
+        gt_final_height_m=gt_h, wall_s=wall,
+    )
+    return {
+        "index": spec.index, "seed": spec.seed, "mass_g": spec.mass_kg * 1e3, "episode": info.index,
+        "od_mm": None if rep.final_od is None else rep.final_od * 1e3,
+        "height_mm": None if rep.final_height is None else rep.final_height * 1e3,
+        "gt_od_mm": gt_od * 1e3, "gt_height_mm": gt_h * 1e3, "passes": rep.passes, "flags": list(info.flags),
+        "label": info.label, "virtual_s": info.duration_s, "wall_s": wall, "ticks": info.n_ticks,
+    }
+
+
+# ---------------------------------------------------------------------- worker processes
+_W: dict[str, Any] = {}
+
+
+def _init_worker(parts_dir: str, frames: bool) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from ropotter_core.robot import FR3Kinematics
+
+    path = Path(parts_dir) / f"part_{os.getpid()}"
+    _W["recorder"] = Recorder(path, frames=frames, force=True)
+    _W["kin"] = FR3Kinematics()
+    _W["path"] = str(path)
+
+
+def _work(spec: DemoSpec) -> tuple[dict, str]:
+    res = run_demo(spec, _W["recorder"], kinematics=_W["kin"])
+    return res, _W["path"]
+
+
+def generate(
+    out: str | Path,
+    task: str,
+    n: int,
+    mass_kg: float,
+    mass_jitter_kg: float = 0.0,
+    workers: int = 2,
+    frames: bool = True,
+    force: bool = False,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Make ``n`` demos into a new store at ``out`` (refused if it exists, unless ``force``)."""
+    specs = plan_demos(task, n, mass_kg, mass_jitter_kg, seed)
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    out = Path(out)
+    if out.exists() and not force:
+        raise FileExistsError(f"{out} already exists (use --force to overwrite)")
+    parts = out.parent / f".{out.name}.parts"
+    if parts.exists():
+        shutil.rmtree(parts)
+    parts.mkdir(parents=True)
+    t0 = time.perf_counter()
+    results: dict[int, tuple[dict, str]] = {}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(specs), desc=f"demos {task}", unit="bowl")
+    try:
+        if workers == 1:
+            _init_worker(str(parts), frames)
+            for s in specs:
+                results[s.index] = _work(s)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(_postfix(results[s.index][0]))
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")  # no forked torch/open3d state
+            with ctx.Pool(min(workers, len(specs)), initializer=_init_worker, initargs=(str(parts), frames)) as pool:
+                for res, path in pool.imap_unordered(_work, specs):
+                    results[res["index"]] = (res, path)
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix_str(_postfix(res))
+        store = EpisodeStore.create(out, force=force)
+        opened: dict[str, EpisodeStore] = {}
+        for i in range(len(specs)):
+            res, path = results[i]
+            if path not in opened:
+                opened[path] = EpisodeStore.open(path, "r")
+            store.import_episode(opened[path], res["episode"], move_frames=True)
+    finally:
+        if bar is not None:
+            bar.close()
+        shutil.rmtree(parts, ignore_errors=True)
+    wall = time.perf_counter() - t0
+    rows = [results[i][0] for i in range(len(specs))]
+    return summarize(rows, task, wall, out, store)
+
+
+def _postfix(res: dict) -> str:
+    od, h = res.get("od_mm"), res.get("height_mm")
+    return f"last {od:.1f}x{h:.1f} mm" if od is not None and h is not None else "last: no measure"
+
+
+def summarize(rows: list[dict], task: str, wall_s: float, out: Path, store: EpisodeStore) -> dict:
+    od = np.array([r["od_mm"] for r in rows if r["od_mm"] is not None])
+    h = np.array([r["height_mm"] for r in rows if r["height_mm"] is not None])
+    goal = BOWL_GOALS[task]
+    flagged = [r["index"] for r in rows if r["flags"]]
+    return {
+        "out": str(out), "task": task, "n": len(rows), "episodes": store.n_episodes,
+        "goal_od_mm": goal[0] * 1e3, "goal_height_mm": goal[1] * 1e3,
+        "od_mm_mean": float(od.mean()) if len(od) else None, "od_mm_std": float(od.std()) if len(od) else None,
+        "height_mm_mean": float(h.mean()) if len(h) else None, "height_mm_std": float(h.std()) if len(h) else None,
+        "flagged": flagged, "n_success": sum(r["label"] == "success" for r in rows),
+        "virtual_s_total": float(sum(r["virtual_s"] for r in rows)), "wall_s": wall_s,
+        "size_bytes": store.size_bytes(), "demos": rows,
+    }
