@@ -88,3 +88,13 @@ def test_no_finger_points_left_with_the_finger_pressed_into_the_wall():
     cell2 = make_cell(seed=5)
     rec2 = run_cell(cell2, N_TICKS, static_path(pose), perception=NoFingerPose(PerceptionConfig(finger=finger)))
     assert min(finger_band_count(r.observation.points, pose, finger) for r, _ in rec2.revolutions) > 100
+
+
+def test_noisier_cameras_still_within_a_millimetre():
+    """5x the default disparity noise (~1.2 mm at 0.4 m): the voxel-count filter keeps FPS off the noise."""
+    from ropotter_core.cell import DepthNoise, default_cameras
+
+    cell = make_cell(seed=6, cameras=tuple(default_cameras(DepthNoise(subpixel=0.4))))
+    rec = run_cell(cell, N_TICKS, static_path(side_finger_pose(cell, 0.002)))
+    assert rec.angle_errors_deg().max() <= 1.0
+    assert np.all(rec.merged_ucd_mm() <= 1.0)

@@ -15,6 +15,12 @@ buffer small (a few thousand voxels per frame) and the merge cheap: the merged c
 the voxel means over the window, farthest-point sampled to ``n_points``. The emitted points are
 rotated by a0 into the clay's orientation at the window's start (the revolution's start orientation).
 
+Noise: a merged voxel must hold at least ``min_voxel_count`` (2) raw points, in practice two frames'
+views of it. A lone return (the tail of the depth noise on the wheel that clears the crop's wheel
+clearance, a speckle) never does, and FPS, which picks the most isolated points first, would put
+exactly those into the 1,024. With 5x the default depth noise this keeps the observation's UCD at
+0.5 mm instead of 3 mm; at the default noise it drops ~15 % of the voxels, all from the edges.
+
 Coverage: the fraction of ``coverage_bins`` azimuth sectors (in the clay's frame) holding merged
 points; below ``min_coverage`` the observation is flagged ``low_coverage``.
 """
@@ -44,6 +50,7 @@ class RevolutionConfig:
     coverage_bins: int = 72  # 5 degree sectors
     min_coverage: float = 0.9
     min_points: int = 32  # fewer merged voxels: not an observation (flagged, nothing emitted)
+    min_voxel_count: int = 2  # merged voxels hit by fewer raw points are dropped as noise (see above)
 
     def __post_init__(self) -> None:
         if not self.voxel > 0:
@@ -164,6 +171,10 @@ class RevolutionMerger:
     def _emit(self, complete: bool) -> Revolution | None:
         cfg = self.config
         merged = VoxelSums.merge(self._parts)
+        n_raw = merged.n_points
+        if cfg.min_voxel_count > 1:
+            keep = merged.counts >= cfg.min_voxel_count
+            merged = VoxelSums(merged.keys[keep], merged.sums[keep], merged.counts[keep])
         flags: list[str] = []
         if not complete:
             flags.append("incomplete_revolution")
@@ -191,7 +202,7 @@ class RevolutionMerger:
             cross_section=cs.points,
             cross_section_mask=cs.mask,
             coverage=float(coverage),
-            n_raw_points=merged.n_points,
+            n_raw_points=n_raw,
             flags=tuple(flags),
         )
         self.n_emitted += 1
