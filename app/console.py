@@ -50,6 +50,42 @@ def fr3_urdf_path() -> Path:
     return Path(franky_sim.__file__).resolve().parent / "assets" / "fr3.urdf"
 
 
+_ARM_CACHE: dict[int, Any] = {}
+
+
+def light_fr3_urdf(max_faces_per_mesh_ratio: int = 12) -> Any:
+    """The FR3 URDF (yourdfpy) with its visual meshes decimated ~12x by Open3D's quadric decimation.
+
+    Why: the shipped visual meshes hold ~240k triangles, several MB sent to every viewer that connects
+    and slow to draw on software WebGL; ~20k keep the arm's look. Colours come from each mesh's
+    material, so the decimated meshes keep them. Cached per process (decimation takes ~1 s)."""
+    import open3d as o3d
+    import trimesh
+    import yourdfpy
+
+    key = int(max_faces_per_mesh_ratio)
+    if key in _ARM_CACHE:
+        return _ARM_CACHE[key]
+    p = fr3_urdf_path()
+    urdf = yourdfpy.URDF.load(str(p), mesh_dir=str(p.parent))
+    geo = urdf.scene.geometry
+    for name, g in list(geo.items()):
+        target = max(150, len(g.faces) // key)
+        if len(g.faces) <= target:
+            continue
+        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(g.vertices), o3d.utility.Vector3iVector(g.faces))
+        m = m.simplify_quadric_decimation(target)
+        mat = getattr(g.visual, "material", None)
+        rgba = getattr(mat, "main_color", None)
+        rgba = np.array([200, 200, 205, 255], np.uint8) if rgba is None else np.asarray(rgba, np.uint8)
+        f = np.asarray(m.triangles)
+        geo[name] = trimesh.Trimesh(
+            np.asarray(m.vertices), f, face_colors=np.tile(rgba, (len(f), 1)), process=False
+        )
+    _ARM_CACHE[key] = urdf
+    return urdf
+
+
 class ViserConsole:
     """The viser server and its scene. `start()` / `stop()`; `gui` holds the handles (tests use them)."""
 
@@ -60,7 +96,7 @@ class ViserConsole:
         port: int = 8080,
         *,
         controls: bool = True,
-        scene_hz: float = 20.0,
+        scene_hz: float = 12.5,
         load_robot: bool = True,
     ) -> None:
         if not (0 < scene_hz <= 60):
@@ -79,6 +115,7 @@ class ViserConsole:
         self._thread: threading.Thread | None = None
         self._seen: dict[str, int] = {}
         self._status_hold_until = 0.0
+        self._last_q: np.ndarray | None = None
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -161,25 +198,24 @@ class ViserConsole:
 
     def _add_robot(self, T_W_B: np.ndarray) -> None:
         try:
-            import yourdfpy
             from viser.extras import ViserUrdf
 
             from ropotter_core.types import Pose
-        except ImportError as e:
-            self.service.note_error(f"viser arm view unavailable: {e}")
+
+            urdf = light_fr3_urdf()
+        except (ImportError, OSError, ValueError) as e:
+            self.service.note_error(f"viser arm view unavailable: {type(e).__name__}: {e}")
             return
-        p = fr3_urdf_path()
         base = Pose.from_matrix(T_W_B)
         self.nodes["robot"] = self.server.scene.add_frame(
             "/robot", show_axes=False, position=base.position, wxyz=base.quat_wxyz
         )
-        urdf = yourdfpy.URDF.load(str(p), mesh_dir=str(p.parent))
         self.urdf = ViserUrdf(self.server, urdf, root_node_name="/robot")
 
     # ------------------------------------------------------------------ gui
     def _build_gui(self) -> None:
         g = self.server.gui
-        g.configure_theme(control_width="small", control_layout="collapsible", dark_mode=True)
+        g.configure_theme(control_width="small", control_layout="fixed", dark_mode=True)
         self.gui["estop"] = g.add_button("E-STOP", color="red", icon=None, hint="stop the arm now; latches until reset")
         self.gui["estop_reset"] = g.add_button("Reset e-stop", color="gray")
         self.gui["status"] = g.add_markdown("**connecting…**")
@@ -273,13 +309,17 @@ class ViserConsole:
         n = self.nodes
         sent = 0
         if snap.finger_position is not None and "finger" in n and self._changed("snap", snap.seq):
-            n["finger"].position = snap.finger_position
-            n["finger"].wxyz = snap.finger_quat_wxyz
-            n["finger"].visible = True
-            sent += 1
-            if self.urdf is not None and snap.joint_q is not None:
-                self.urdf.update_cfg(np.concatenate([snap.joint_q, [0.0]]))
+            q = snap.joint_q
+            moved = self._last_q is None or q is None or float(np.abs(q - self._last_q).max()) > 1e-4
+            if moved:  # an arm at rest sends nothing: idle watchers cost nothing
+                n["finger"].position = snap.finger_position
+                n["finger"].wxyz = snap.finger_quat_wxyz
+                n["finger"].visible = True
                 sent += 1
+                if self.urdf is not None and q is not None:
+                    self.urdf.update_cfg(np.concatenate([q, [0.0]]))
+                    sent += 1
+                self._last_q = None if q is None else q.copy()
             if snap.wheel_angle is not None and "wheel" in n:
                 a = 0.5 * snap.wheel_angle
                 n["wheel"].wxyz = (np.cos(a), 0.0, 0.0, np.sin(a))

@@ -17,6 +17,7 @@ import io
 import queue
 import secrets
 import threading
+import time
 import zipfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
@@ -26,6 +27,9 @@ from typing import Any
 import numpy as np
 
 from app.api_models import check_name
+
+# Where the simulated finger starts: on the axis, well above any lump (m, wheel frame).
+PARK_POSITION = (0.0, 0.0, 0.15)
 
 # The goal bowls of the paper (outer diameter, height), metres.
 TASKS: dict[str, tuple[float, float]] = {"wide": (0.100, 0.060), "tall": (0.070, 0.070)}
@@ -54,6 +58,7 @@ class ServiceConfig:
     task: str = "wide"
     mass_kg: float = 0.30
     start_loop: bool = True
+    record_frames: bool = True  # raw camera frames in each episode (replay runs perception on them)
 
     def __post_init__(self) -> None:
         if self.robot not in ("sim", "franky"):
@@ -232,7 +237,7 @@ class CellService:
         self._stop_evt = threading.Event()
         self._thread: threading.Thread | None = None
         self._worker: threading.Thread | None = None
-        self._work: queue.Queue = queue.Queue(maxsize=64)
+        self._work: queue.Queue = queue.Queue(maxsize=250)  # 10 s of ticks
         self._recording: dict[str, Any] = {"active": False, "name": None, "ticks": 0}
         self._rollout: dict[str, Any] = {"active": False, "checkpoint": None, "chunks": 0, "ms": None}
         self.watchers = 0  # telemetry websockets
@@ -248,6 +253,7 @@ class CellService:
         self._policy: Any = None
         self._in_loop: queue.Queue = queue.Queue()  # commands run in the loop thread between ticks
         self._last_obs: Any = None
+        self._recorder: Any = None
         self.want_raw = False  # the 3D view asks for raw frames (costly: off unless shown)
         self._wheel_hist: list[tuple[float, float]] = []
         self._probe_all()
@@ -297,8 +303,22 @@ class CellService:
             self._error(f"control loop not started: {type(e).__name__}: {e}")
             self._mark("control", False, f"failed to start: {type(e).__name__}: {e}")
             return
+        if self._cell is not None:
+            self._cell.render_frames()  # warm the ray-casting scene before the first timed tick
         if self.config.start_loop:
             self._loop.start()
+
+    def _park_q(self, kin: Any) -> np.ndarray | None:
+        """Joint angles with the finger parked above the clay (PARK_POSITION, pointing down), so the
+        simulated arm does not start inside the lump; None (the backend's default) if IK fails."""
+        from ropotter_core.robot import READY_Q
+        from ropotter_core.types import Pose
+
+        res = kin.ik(Pose(np.asarray(PARK_POSITION)), q0=READY_Q)
+        if not res.success:
+            self._error(f"park pose unreachable ({PARK_POSITION}); the arm starts at READY_Q")
+            return None
+        return res.q
 
     def _build(self) -> None:
         """Compose cell, robot backend, browser input and control loop (25 Hz, real-time clock)."""
@@ -317,7 +337,7 @@ class CellService:
 
             backend = FrankyBackend(self.config.robot_host, kinematics=kin)
         else:
-            backend = P["robot"]["KinematicSimBackend"](kin)
+            backend = P["robot"]["KinematicSimBackend"](kin, q0=self._park_q(kin))
         self._backend = backend
         self._T_W_B = kin.T_W_B.matrix()
         self._browser = P["teleop"]["BrowserInput"]() if self.available("teleop") else None
@@ -335,6 +355,11 @@ class CellService:
                 self._backend.stop()
             except Exception as e:
                 self._error(f"backend stop: {e}")
+        if self._recorder is not None:
+            try:
+                self._in_worker(self._recorder.close)  # an open take is flushed: recovered on next open
+            except Exception as e:
+                self._error(f"recorder close: {e}")
         self._stop_evt.set()
         for th in (self._thread, self._worker):
             if th is not None and th.is_alive():
@@ -401,10 +426,13 @@ class CellService:
         )
         for ev in rec.events:
             self._submit(lambda ev=ev: self._handle_event(ev))
-        if ct is not None and ct.frames and self._perception is not None:
-            frames, pose = ct.frames, st.finger_pose
-            self._submit(lambda: self._perceive(frames, pose))
+        if (ct is not None and ct.frames and self._perception is not None) or self._recorder_active():
+            self._submit(lambda: self._pipeline(rec))
         self._publish(snap)
+
+    def _recorder_active(self) -> bool:
+        r = self._recorder
+        return r is not None and r.recording
 
     def _submit(self, job: Callable[[], None]) -> None:
         try:
@@ -425,15 +453,38 @@ class CellService:
             self._error(f"{ev.kind}: {e}")
 
     # ----------------------------------------------------------------- perception & co (worker thread)
-    def _perceive(self, frames: tuple, finger_pose: Any) -> None:
+    def _pipeline(self, rec: Any) -> None:
+        """One tick's heavy half, in tick order: perception of its frames (-> observation, mesh, policy),
+        then the recorder row with the observation that tick delivered."""
+        ct = rec.cell
+        frames = tuple(ct.frames) if ct is not None else ()
+        obs = self._perceive(frames, rec.state.finger_pose) if frames and self._perception is not None else None
+        r = self._recorder
+        if r is not None and r.recording:
+            gt = None
+            if ct is not None:
+                gt = (float(ct.clay.outer_diameter), float(ct.clay.height))
+            wa = self._perception.wheel_angle if self._perception is not None else None
+            r.record(
+                rec.t_actual, rec.state.finger_pose, rec.state.q, rec.command.pose if rec.command else None,
+                source=rec.source or "", t_scheduled=rec.t_scheduled, joint_dq=rec.state.dq, overrun=rec.overrun,
+                wheel_angle=wa, observation=obs, frames=[(f, rec.state.finger_pose) for f in frames],
+                ground_truth=gt,
+            )
+            with self._lock:
+                self._recording["ticks"] = r.ticks
+
+    def _perceive(self, frames: tuple, finger_pose: Any) -> Any:
         raw: list[tuple[np.ndarray, np.ndarray]] = []
+        last_obs = None
         for fr in frames:
             res = self._perception.process(fr, finger_pose)
             if self.want_raw:
                 raw.append(fr.to_points(stride=2))
             obs = res.observation
             if obs is not None:
-                self._on_observation(obs)
+                obs = self._on_observation(obs)
+                last_obs = obs
         if raw:
             pts = np.concatenate([p for p, _ in raw])
             cols = np.concatenate([c for _, c in raw])
@@ -441,8 +492,9 @@ class CellService:
                 self._scene = replace(
                     self._scene, frames_version=self._scene.frames_version + 1, raw_points=pts, raw_colors=cols
                 )
+        return last_obs
 
-    def _on_observation(self, obs: Any) -> None:
+    def _on_observation(self, obs: Any) -> Any:
         cs = obs.cross_section
         if cs is not None and obs.cross_section_mask is not None:
             cs = cs[np.asarray(obs.cross_section_mask, bool)]
@@ -454,9 +506,12 @@ class CellService:
                 sc = replace(sc, mesh_version=sc.mesh_version + 1, mesh_vertices=mesh[0], mesh_faces=mesh[1])
             self._scene = sc
             self._last_obs = obs
+        if mesh is not None:  # the recorder and the mesh policy read the estimate from the observation
+            obs = replace(obs, mesh_vertices=mesh[0], mesh_faces=mesh[1])
         if self._rollout["active"]:
             self._act(obs)
         self._notify()
+        return obs
 
     def _update_mesh(self, obs: Any) -> tuple[np.ndarray, np.ndarray] | None:
         """RoPotter-Mesh: M0 from the first observation's section, then one step per observation."""
@@ -708,33 +763,127 @@ class CellService:
             self._scene = replace(self._scene, points=None, cross_section=None, mesh_vertices=None, mesh_faces=None)
         self._notify()
 
-    def start_recording(self, name: str | None = None, client: str | None = None) -> str:
-        self.arbiter.check(client)
-        if name is not None:
-            check_name(name)
+    def _in_worker(self, fn: Callable[[], Any], timeout: float = 10.0) -> Any:
+        """Run `fn` in the worker thread, after the ticks already queued (recorder calls stay in tick
+        order), and return its result or raise its exception."""
+        if threading.current_thread() is self._worker or self._worker is None or not self._worker.is_alive():
+            return fn()
+        done = threading.Event()
+        box: dict[str, Any] = {}
+
+        def job() -> None:
+            try:
+                box["v"] = fn()
+            except Exception as e:
+                box["e"] = e
+            finally:
+                done.set()
+
+        self._work.put(job, timeout=timeout)
+        if not done.wait(timeout):
+            raise NotAvailable(f"the worker did not answer within {timeout:.0f} s (perception backlog)")
+        if "e" in box:
+            raise box["e"]
+        return box.get("v")
+
+    def _need_recorder(self) -> None:
         if not self.available("recorder"):
             raise NotAvailable(f"recording unavailable: {self.components['recorder'].detail}")
-        raise NotAvailable("recording: recorder present but not wired yet")
+        if self._loop is None:
+            raise NotAvailable("recording unavailable: the control loop is not running")
+
+    def start_recording(self, name: str | None = None, client: str | None = None) -> str:
+        """Open a take in session `name` (a zarr episode store in sessions_dir; default: today's)."""
+        self.arbiter.check(client)
+        self._need_recorder()
+        if name is None:
+            name = time.strftime("session_%Y%m%d") + ".zarr"
+        check_name(name)
+        if "." not in name:
+            name += ".zarr"
+        path = self.config.sessions_dir / name
+
+        def go() -> str:
+            if self._recorder is not None and self._recorder.recording:
+                raise ValueError(f"already recording into {self._recording['name']}: stop or discard first")
+            if self._recorder is None or self._recording["name"] != name:
+                if self._recorder is not None:
+                    self._recorder.close()
+                self._recorder = self._pieces["recorder"]["Recorder"](path, frames=self.config.record_frames)
+            with self._lock:
+                task, mass = self._task, self._mass
+            self._recorder.start(
+                task, mass, operator=client or "", source="browser", goal=TASKS[task],
+                extra={"console": True, "robot": self.config.robot, "cameras": self.config.cameras},
+            )
+            with self._lock:
+                self._recording.update(active=True, name=name, ticks=0)
+            return name
+
+        out = self._in_worker(go)
+        self._notify()
+        return out
 
     def stop_recording(self, client: str | None = None) -> str:
+        """Commit the take as the next episode of its session (label 'unknown' until marked)."""
         self.arbiter.check(client)
-        if not self.available("recorder"):
-            raise NotAvailable(f"recording unavailable: {self.components['recorder'].detail}")
-        raise NotAvailable("recording: recorder present but not wired yet")
+        self._need_recorder()
+
+        def go() -> str:
+            r = self._recorder
+            if r is None or not r.recording:
+                raise ValueError("not recording: nothing to stop")
+            final = {}
+            snap = self._snapshot
+            if snap.clay is not None:
+                final = {"final_od_m": snap.clay.outer_diameter, "final_height_m": snap.clay.height}
+            info = r.stop("unknown", **final)
+            with self._lock:
+                self._recording.update(active=False, ticks=0, last_episode=info.index)
+            flags = f", flags {', '.join(info.flags)}" if info.flags else ""
+            return (
+                f"episode {info.index} saved in {self._recording['name']}: {info.n_ticks} ticks, "
+                f"{info.n_obs} observations, {info.rate_hz:.1f} Hz{flags}"
+            )
+
+        out = self._in_worker(go)
+        self._notify()
+        return out
 
     def discard_recording(self, client: str | None = None) -> None:
         self.arbiter.check(client)
-        if not self.available("recorder"):
-            raise NotAvailable(f"recording unavailable: {self.components['recorder'].detail}")
-        raise NotAvailable("recording: recorder present but not wired yet")
+        self._need_recorder()
+
+        def go() -> None:
+            r = self._recorder
+            if r is None or not r.recording:
+                raise ValueError("not recording: nothing to discard")
+            r.discard()
+            with self._lock:
+                self._recording.update(active=False, ticks=0)
+
+        self._in_worker(go)
+        self._notify()
 
     def label(self, label: str, episode: int | None = None, client: str | None = None) -> None:
+        """Mark an episode (default: the last one saved) a success or a failure (relabel allowed)."""
         self.arbiter.check(client)
         if label not in ("success", "failure"):
             raise ValueError(f"label must be 'success' or 'failure', got {label!r}")
-        if not self.available("recorder"):
-            raise NotAvailable(f"labels unavailable: {self.components['recorder'].detail}")
-        raise NotAvailable("labels: recorder present but not wired yet")
+        self._need_recorder()
+
+        def go() -> None:
+            r = self._recorder
+            k = self._recording.get("last_episode") if episode is None else episode
+            if r is None or k is None:
+                raise ValueError("no episode to label: record and stop one first")
+            n = r.store.n_episodes
+            if not (0 <= k < n):
+                raise ValueError(f"episode {k} does not exist in {self._recording['name']} ({n} episodes)")
+            r.relabel(int(k), label)
+
+        self._in_worker(go)
+        self._notify()
 
     def start_rollout(self, checkpoint: str, client: str | None = None) -> None:
         self.arbiter.check(client)
@@ -790,13 +939,14 @@ class CellService:
             if p.name.startswith("."):
                 continue
             files = [p] if p.is_file() else [f for f in p.rglob("*") if f.is_file()]
+            summary = _store_summary(p) if p.is_dir() else (None, [])
             out.append(
                 {
                     "name": p.name,
-                    "episodes": _count_episodes(p),
+                    "episodes": summary[0],
                     "size_bytes": int(sum(f.stat().st_size for f in files)),
                     "modified": p.stat().st_mtime,
-                    "labels": _labels(p),
+                    "labels": summary[1],
                 }
             )
         return out
@@ -835,27 +985,25 @@ class CellService:
                 self._error(f"listener: {type(e).__name__}: {e}")
 
 
-def _count_episodes(p: Path) -> int | None:
-    ends = p / "meta" / "episode_ends"
-    if not ends.exists():
-        return None
+def _store_summary(p: Path) -> tuple[int | None, list[str]]:
+    """(episodes, labels) of a session: through the episode store when it opens, else the raw
+    DP3/ReplayBuffer layout (meta/episode_ends); (None, []) for anything else."""
     try:
-        import zarr
+        from ropotter_core.data import EpisodeStore
 
-        return int(zarr.open_array(str(ends), mode="r").shape[0])
+        st = EpisodeStore.open(p, "r")
+        return st.n_episodes, [str(e.get("label", "unknown")) for e in st.episodes]
     except Exception:
-        return None
-
-
-def _labels(p: Path) -> list[str]:
+        pass
     try:
         import zarr
 
         g = zarr.open_group(str(p), mode="r")
+        n = int(g["meta/episode_ends"].shape[0])
         labels = g.attrs.get("labels")
-        return [str(x) for x in labels] if isinstance(labels, list) else []
+        return n, [str(x) for x in labels] if isinstance(labels, list) else []
     except Exception:
-        return []
+        return None, []
 
 
 def _file_chunks(p: Path, size: int = 1 << 16) -> Iterator[bytes]:

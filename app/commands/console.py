@@ -31,11 +31,15 @@ DEFAULTS = {
 def add_arguments(p: argparse.ArgumentParser) -> None:
     # defaults are None so a config file can fill what the command line left out
     p.add_argument("--host", default=None, help="bind address of the API and viser (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=None, help="HTTP port of the API and operator page (default 8000)")
+    p.add_argument(
+        "--port", type=int, default=None, help="HTTP port of the API and operator page (default 8000)"
+    )
     p.add_argument("--viser-port", type=int, default=None, help="port of the viser 3D view (default 8080)")
     p.add_argument("--robot", choices=("sim", "franky"), default=None, help="robot backend (default sim)")
     p.add_argument("--robot-host", default=None, help="FR3 or franky-sim address for --robot franky")
-    p.add_argument("--cameras", choices=("sim", "realsense"), default=None, help="camera source (default sim)")
+    p.add_argument(
+        "--cameras", choices=("sim", "realsense"), default=None, help="camera source (default sim)"
+    )
     p.add_argument("--camera-serials", default=None, help="RealSense serials A,B for --cameras realsense")
     p.add_argument("--calibration", default=None, help="camera calibration JSON for --cameras realsense")
     p.add_argument("--sessions", default=None, help="folder of recorded sessions (default ./sessions)")
@@ -43,7 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", choices=("wide", "tall"), default=None, help="goal bowl (default wide)")
     p.add_argument("--mass-kg", type=float, default=None, help="clay mass in kg (default 0.30)")
     p.add_argument("--config", default=None, help="JSON file with any of these options")
-    p.add_argument("--token", default=None, help="API token (required beyond localhost; printed if generated)")
+    p.add_argument(
+        "--token", default=None, help="API token (required beyond localhost; printed if generated)"
+    )
 
 
 def resolve_options(args: argparse.Namespace) -> dict:
@@ -113,7 +119,9 @@ def run(args: argparse.Namespace) -> int:
     )
     shown = "127.0.0.1" if o["host"] in ("0.0.0.0", "::") else o["host"]
     q = f"?token={token}" if token else ""
-    print(f"ropotter console: operator page http://{shown}:{o['port']}/{q}  (3D view http://{shown}:{o['viser_port']})")
+    print(
+        f"ropotter console: operator page http://{shown}:{o['port']}/{q}  (3D view http://{shown}:{o['viser_port']})"
+    )
     for c in service.component_list():
         if not c.available:
             print(f"  unavailable: {c.name}: {c.detail}")

@@ -36,6 +36,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon", type=int, default=None, help="actions predicted per chunk (default 8)")
     p.add_argument("--n-obs-steps", type=int, default=None, help="observations conditioned on (default 1)")
     p.add_argument("--n-action-steps", type=int, default=None, help="actions executed per chunk (default 8)")
+    p.add_argument(
+        "--task", choices=("wide", "tall"), default=None, help="train on this task's episodes only"
+    )
+    p.add_argument(
+        "--labels", default="success,unknown", help="episode labels to train on (default: all but failures)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -73,9 +79,11 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
     )
+    labels = tuple(x.strip() for x in args.labels.split(",") if x.strip())
     result = train(
-        args.data, args.encoder, args.out, pc, tc, resume=args.resume, progress=not args.no_progress
-    )
+        args.data, args.encoder, args.out, pc, tc, resume=args.resume, progress=not args.no_progress,
+        task=args.task, labels=labels,
+    )  # fmt: skip
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:

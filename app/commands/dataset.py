@@ -1,0 +1,46 @@
+"""`ropotter dataset info PATH` and `ropotter dataset export PATH --episode K --out DIR` (PLY via Open3D)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    i = sub.add_parser("info", help="episodes, lengths, tasks, masses, sizes, flags")
+    i.add_argument("path")
+    i.add_argument("--json", action="store_true")
+    i.add_argument("--episodes", action="store_true", help="also list every episode")
+    e = sub.add_parser("export", help="an episode's clouds and meshes as PLY")
+    e.add_argument("path")
+    e.add_argument("--episode", type=int, required=True)
+    e.add_argument("--out", required=True)
+    e.add_argument("--every", type=int, default=1, help="every Nth observation (default all)")
+    e.add_argument("--force", action="store_true")
+    e.add_argument("--json", action="store_true")
+    r = sub.add_parser("relabel", help="set an episode's success label (success | failure | unknown)")
+    r.add_argument("path")
+    r.add_argument("--episode", type=int, required=True)
+    r.add_argument("--label", required=True, choices=("success", "failure", "unknown"))
+    r.add_argument("--note", default="")
+    r.add_argument("--json", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.cli import print_result
+    from ropotter_core.data.export import export_episode, info
+    from ropotter_core.data.store import EpisodeStore
+
+    if args.action == "info":
+        res = info(EpisodeStore.open(args.path, "r"))
+        if not args.json and not args.episodes:
+            res.pop("episode_list")
+        print_result(res, args.json)
+    elif args.action == "export":
+        print_result(export_episode(EpisodeStore.open(args.path, "r"), args.episode, args.out, args.force,
+                                    args.every), args.json)
+    else:
+        st = EpisodeStore.open(args.path, "a")
+        st.relabel(args.episode, args.label, args.note)
+        print_result({"episode": args.episode, "label": args.label}, args.json)
+    return 0
