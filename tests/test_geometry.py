@@ -125,3 +125,15 @@ def test_voxel_merge_dense_path_equals_sort_path():
     far = [VoxelSums.from_points(np.array([[-1.0, -1.0, -1.0]]), 0.001), parts[0]]
     a, b = VoxelSums.merge(far), VoxelSums.merge(far, max_dense_cells=0)
     assert np.array_equal(a.keys, b.keys)
+
+
+def test_unreduced_parts_merge_like_reduced_ones():
+    p = bowl_cloud(6000, seed=4)
+    chunks = np.array_split(p, 5)
+    a = VoxelSums.merge([VoxelSums.from_points(c, 0.002) for c in chunks])
+    b = VoxelSums.merge([VoxelSums.from_points(c, 0.002, reduce=False) for c in chunks])
+    single = VoxelSums.merge([VoxelSums.from_points(p, 0.002, reduce=False)])
+    for other in (b, single):
+        assert np.array_equal(a.keys, other.keys)
+        np.testing.assert_array_equal(a.counts, other.counts)
+        np.testing.assert_allclose(a.sums, other.sums, rtol=1e-12, atol=1e-15)

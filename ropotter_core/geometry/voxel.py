@@ -41,11 +41,16 @@ class VoxelSums:
         return cls(np.empty(0, np.int64), np.empty((0, 3)), np.empty(0, np.int64))
 
     @classmethod
-    def from_points(cls, points: np.ndarray, voxel: float) -> VoxelSums:
+    def from_points(cls, points: np.ndarray, voxel: float, reduce: bool = True) -> VoxelSums:
+        """Voxel sums of (N, 3) points. ``reduce=False`` keeps one entry per point (unsorted keys,
+        counts of 1): a valid input to ``merge``, which adds equal keys anyway, and free to make."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if len(p) == 0:
             return cls.empty()
-        keys, inv = np.unique(voxel_keys(p, voxel), return_inverse=True)
+        keys = voxel_keys(p, voxel)
+        if not reduce:
+            return cls(keys, p, np.ones(len(p), np.int64))
+        keys, inv = np.unique(keys, return_inverse=True)
         return cls._reduce(keys, inv, p, np.ones(len(p), np.int64))
 
     @staticmethod
@@ -68,8 +73,6 @@ class VoxelSums:
         parts = [p for p in parts if len(p.keys)]
         if not parts:
             return cls.empty()
-        if len(parts) == 1:
-            return parts[0]
         keys = np.concatenate([p.keys for p in parts])
         sums = np.concatenate([p.sums for p in parts])
         counts = np.concatenate([p.counts for p in parts])

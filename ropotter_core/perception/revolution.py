@@ -10,9 +10,10 @@ A window that has not closed after ``max_window_s`` (the wheel stopped or slowed
 flagged ``incomplete_revolution``, so the consumers never starve.
 
 Frames arrive already de-rotated by their angle into the tracker's reference orientation (angle 0)
-and are reduced on arrival to voxel sums (``voxel`` metres, exact means per voxel), which keeps the
-buffer small (a few thousand voxels per frame) and the merge cheap: the merged cloud is the union of
-the voxel means over the window, farthest-point sampled to ``n_points``. The emitted points are
+and keep only their voxel keys (``voxel`` metres) next to the points; the merge adds every raw point
+of the window into its voxel at once (a sort-free ``bincount`` over the occupied box), so the merged
+cloud is the exact mean of the raw points per voxel (a frame's returns are ~1 per voxel, so reducing
+each frame first would save nothing), farthest-point sampled to ``n_points``. The emitted points are
 rotated by a0 into the clay's orientation at the window's start (the revolution's start orientation).
 
 Noise: a merged voxel must hold at least ``min_voxel_count`` (2) raw points, in practice two frames'
@@ -126,7 +127,7 @@ class RevolutionMerger:
             raise ValueError("frame points contain NaN or infinite coordinates")
         if self._a0 is not None and t < self._last_t:
             raise ValueError(f"frame time {t} is before the window's last frame {self._last_t}")
-        part = VoxelSums.from_points(p, self.config.voxel)  # may raise: before any state changes
+        part = VoxelSums.from_points(p, self.config.voxel, reduce=False)  # may raise: before any change
         out = None
         k = self._revolution_index(angle)
         if self._a0 is not None:
