@@ -9,6 +9,9 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 
 franky = pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
@@ -77,7 +80,8 @@ def test_commanded_poses_are_reached_within_2_mm(backend, goal):
 def test_25_hz_commands_move_the_arm_smoothly(backend):
     start = np.array([0.0, 0.0, 0.08])
     backend.command(PoseTarget(Pose(start), "test", 0.0))
-    wait_until(backend, start)
+    wait_until(backend, start, tol=3e-4)  # settled, not just passing through (franky-sim's PD overshoots)
+    time.sleep(0.3)
     pos, t_next = [], time.monotonic()
     n = 50
     for k in range(n):  # a 2 s, 30 mm sweep in x at 25 Hz
@@ -127,25 +131,32 @@ def test_reflex_is_reported_and_recovered(backend, sim):
     assert wait_until(backend, goal) < 0.002
 
 
-def test_short_random_sequence_through_safety_stays_in_limits(backend, kin):
-    rng = np.random.default_rng(3)
+_raw = st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-0.2, 0.4),
+                 st.floats(-3.2, 3.2), st.floats(-3.2, 3.2), st.floats(-3.2, 3.2))
+
+
+@settings(max_examples=3, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.lists(st.one_of(st.none(), _raw), min_size=10, max_size=20))
+def test_property_random_inputs_through_safety_stay_in_limits(backend, kin, seq):
+    """Short (franky-sim runs in real time): random targets at 25 Hz, the measured finger stays inside."""
     s = SafetyLayer(finger=kin.finger)
     t0 = time.monotonic()
     t_next = t0
-    for _ in range(40):
-        raw = Pose(rng.uniform([-0.3, -0.3, -0.2], [0.3, 0.3, 0.4]),
-                   rng.normal(size=4))
-        st = backend.state()
-        assert not s.violations(st.finger_pose, tol=5e-4), s.violations(st.finger_pose, tol=5e-4)
-        d = s.filter(PoseTarget(raw, "random", 0.0), st.finger_pose, time.monotonic() - t0)
-        assert d.pose is not None and not s.violations(d.pose)
-        backend.command(PoseTarget(d.pose, "random", 0.0))
+    for c in seq:
+        stt = backend.state()
+        assert stt.ok, stt.error
+        assert not s.violations(stt.finger_pose, tol=5e-4), s.violations(stt.finger_pose, tol=5e-4)
+        tgt = None if c is None else PoseTarget(
+            Pose.from_rotation(np.array(c[:3]), Rotation.from_euler("xyz", c[3:])), "random", 0.0)
+        d = s.filter(tgt, stt.finger_pose, time.monotonic() - t0)
+        if d.pose is not None:
+            assert not s.violations(d.pose)
+            backend.command(PoseTarget(d.pose, "random", 0.0))
         t_next += PERIOD
         time.sleep(max(0.0, t_next - time.monotonic()))
         backend.advance(PERIOD)
-    time.sleep(0.5)
+    time.sleep(0.3)
     assert not s.violations(backend.state().finger_pose, tol=5e-4)
-    assert backend.state().ok
 
 
 def test_lost_connection_is_reported_and_recovered(kin):

@@ -53,19 +53,21 @@ class RealtimeClock:
 
     realtime = True
 
-    def __init__(self) -> None:
+    def __init__(self, tail_s: float = 0.0015) -> None:
         self._t0 = time.monotonic()
+        self.tail_s = float(tail_s)
 
     def now(self) -> float:
         return time.monotonic() - self._t0
 
     def sleep_until(self, t: float) -> None:
-        # sleep most of the way, then yield in short naps: sub-millisecond wake-ups without spinning
+        # one long sleep to ``tail_s`` before the slot, then 0.2 ms naps: sub-millisecond wake-ups on
+        # an idle machine without burning a shared core (a busy spin measured no better under load)
         while True:
             rem = t - self.now()
             if rem <= 0:
                 return
-            time.sleep(rem - 0.0015 if rem > 0.002 else 0.0002)
+            time.sleep(rem - self.tail_s if rem > self.tail_s + 0.0005 else 0.0002)
 
 
 @dataclass(frozen=True)
@@ -251,10 +253,6 @@ class ControlLoop:
         if advance is not None:
             advance(dt)
         state = self.backend.state()
-        cell_tick = None
-        if self.cell is not None and dt > 0:  # the first tick only establishes the time origin
-            cell_tick = self.cell.step(dt, state.finger_pose)
-
         # where a relative input integrates from: the last safe command (deterministic, no lag build-up)
         ref = self.safety.last_command or state.finger_pose
         target = self._due_action(t, notes)
@@ -289,6 +287,12 @@ class ControlLoop:
         if dec.pose is not None:
             command = PoseTarget(dec.pose, target.source if target else source, t)
             self.backend.command(command)
+
+        # the cell last: the arm gets its command with the least latency, and the cell (clay, cameras)
+        # advances over the same interval with the finger pose measured at t
+        cell_tick = None
+        if self.cell is not None and dt > 0:  # the first tick only establishes the time origin
+            cell_tick = self.cell.step(dt, state.finger_pose)
 
         work = self.clock.now() - t if self.clock.realtime else 0.0
         self._hist.append((t, t_sched, dt, work))
