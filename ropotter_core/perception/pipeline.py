@@ -1,15 +1,17 @@
 """The perception pipeline, one camera frame at a time: what the console, recorder and replay call.
 
-Per frame (``Perception.process(frame, finger_pose)``): back-project the depth image into W, find the
-markers and the wheel angle, crop to the clay (wheel, markers, background, finger at the frame's
-robot state), de-rotate the clay points by -angle into the reference orientation and add them to the
-revolution buffer; when the wheel has turned once since the window opened, the buffer emits a merged
-Observation (1,024 FPS points, the RoPotter-2D cross-section, coverage, point count, flags).
+Per frame (``Perception.process(frame, finger_pose)``): back-project the depth image into W (only the
+pixels near the wheel plane or above it, where markers and clay can be), find the markers and the
+wheel angle, crop to the clay (wheel, markers, background, finger at the frame's robot state),
+de-rotate the clay points by -angle into the reference orientation and add them to the revolution
+buffer; when the wheel has turned once, the buffer emits a merged Observation (1,024 FPS points, the
+RoPotter-2D cross-section, coverage, point count, flags) on the frame that closed the revolution.
 
 Bad frames never touch the buffer: a frame older than the newest accepted one (``out_of_order``),
-a second frame of one camera at the same time (``duplicate``), one with no depth returns (``empty``), NaN or infinite points or timestamp (``non_finite``), or no
-visible marker (``markers_lost``: no angle is invented, its points are not merged) comes back as a
-flagged FrameResult with ``accepted`` False. Wrong types (not a CameraFrame, a finger pose that is not
+a second frame of one camera at the same time (``duplicate``), one with no depth returns
+(``empty``), NaN or infinite points, calibration or timestamp (``non_finite``), or no visible marker
+(``markers_lost``: no angle is invented, its points are not merged) comes back as a flagged
+FrameResult with ``accepted`` False. Wrong types (not a CameraFrame, a finger pose that is not
 a Pose) are programming errors and raise ValueError.
 """
 
@@ -73,7 +75,8 @@ class Perception:
     """Marker tracking, cropping, de-rotation and the revolution merge, for a stream of frames.
 
     State kept between frames: the angle filter (two references, angle, rate, 2x2 covariance), each
-    camera's pixel rays, and the open window's per-frame voxel sums (a few thousand voxels each).
+    camera's pixel rays, and the open window's clay points with their voxel keys (~2k per frame).
+    Not thread-safe: one caller (the service's perception worker, replay) feeds it in time order.
     """
 
     def __init__(self, config: PerceptionConfig | None = None) -> None:
