@@ -92,14 +92,17 @@ def bench_kinematics(n: int) -> dict:
     # the reference gets the same warm start and the same targets (in B), full 6-D
     B_W = pose_to_se3(kin.T_W_B).inverse()
     q = kin.ik(targets[0], READY_Q).q
-    ok_ref, its_ref = 0, 0
+    ok_ref, its_ref, ref_q = 0, 0, []
     t = time.perf_counter()
     for tg in targets:
         q2, succ, it = _clik_reference(model, data, fid, B_W * pose_to_se3(tg), q)
         ok_ref += succ
         its_ref += it
         q = q2
+        ref_q.append(q2)
     ik_ref_ms = (time.perf_counter() - t) / n * 1e3
+    # the plain CLIK knows no joint limits: how often is its answer one the FR3 could not take?
+    ref_in_limits = float(np.mean([np.all((qq >= kin.q_lower) & (qq <= kin.q_upper)) for qq in ref_q]))
     # ours on the same full 6-D task as the reference
     kin6 = FR3Kinematics(roll_free=False)
     q = kin6.ik(targets[0], READY_Q).q
@@ -119,7 +122,7 @@ def bench_kinematics(n: int) -> dict:
         "fk_ms": fk_ms, "fk_ref_pinocchio_ms": fk_ref_ms, "fk_ratio": fk_ms / fk_ref_ms,
         "ik_ms": ik_ms, "ik_ref_clik_ms": ik_ref_ms, "ik_ratio": ik_ms / ik_ref_ms,
         "ik_6d_ms": ik6_ms, "ik_6d_ratio": ik6_ms / ik_ref_ms, "ik_6d_success": ok6 / n,
-        "ik_success": ok / n, "ik_ref_success": ok_ref / n,
+        "ik_success": ok / n, "ik_ref_success": ok_ref / n, "ik_ref_within_joint_limits": ref_in_limits,
         "ik_iterations_mean": its / n, "ik_ref_iterations_mean": its_ref / n, "ik_cold_ms": ik_cold_ms,
     }
 
