@@ -102,6 +102,41 @@ class StateHistory:
         return Pose.from_rotation(a.position + f * (b.position - a.position), rot)
 
 
+class MeshTracker:
+    """RoPotter-Mesh over a stream of merged observations: M0 from the first usable section, then one
+    step per observation; the vertices travel with the observation (``mesh_vertices``/``mesh_faces``)."""
+
+    def __init__(self, finger: Any) -> None:
+        self.finger = finger
+        self.estimator = None
+        self.last_error = ""
+
+    def update(self, obs: Observation) -> tuple[Observation, Any]:
+        from ropotter_core.estimator.estimator import MeshEstimator
+        from ropotter_core.perception import slab_points
+
+        slab = slab_points(obs.points)[0]
+        est = None
+        if self.estimator is None:
+            try:
+                self.estimator = MeshEstimator(slab, finger=self.finger, t=obs.t)
+                est = self.estimator.estimate
+            except ValueError as e:  # too few section points yet: try at the next revolution
+                self.last_error = str(e)
+        else:
+            est = self.estimator.step(slab, obs.finger_pose, obs.t)
+        if est is None:
+            return obs, None
+        flags = obs.flags + (() if est.ok else ("mesh_failed",))
+        # boundary loop first: a fixed-size record (schema.MESH_SIZE) that must cut keeps the surface
+        n = len(est.vertices)
+        order = np.concatenate([est.boundary, np.setdiff1d(np.arange(n), est.boundary)])
+        inv = np.empty(n, dtype=np.int64)
+        inv[order] = np.arange(n)
+        return dataclasses.replace(obs, mesh_vertices=est.vertices[order], mesh_faces=inv[est.faces],
+                                   flags=flags), est
+
+
 class Session:
     """Cell + arm + safety + control loop + perception + estimator + recorder + an input or policy."""
 
@@ -135,11 +170,10 @@ class Session:
         self.policy = policy
         self.recorder = recorder
         self.history = StateHistory()
-        self.estimator = None
+        self.mesh: MeshTracker | None = None
         self.last_observation: Observation | None = None
         self.observations = 0
         self.on_observation: list[Callable[[Observation], None]] = []
-        self._estimator_failed = ""
         self.loop = None
         self.reset()
 
@@ -163,10 +197,9 @@ class Session:
             self.backend.reset(q)
         self.perception.reset()
         self.history.clear()
-        self.estimator = None
+        self.mesh = MeshTracker(self.finger) if c.estimator else None
         self.last_observation = None
         self.observations = 0
-        self._estimator_failed = ""
         self.loop = ControlLoop(self.backend, cell=self.cell, input_source=self.input,
                                 safety=SafetyLayer(finger=self.finger), rate_hz=c.rate_hz, clock=c.clock)
         if hasattr(self.input, "reset"):
@@ -213,27 +246,10 @@ class Session:
         return SessionTick(rec, tuple(frames), tuple(results), new_obs, mesh, self.perception.wheel_angle)
 
     def _estimate(self, obs: Observation) -> tuple[Observation, Any]:
-        """RoPotter-Mesh on a merged observation; the vertices travel with the observation."""
         self.observations += 1
-        if not self.config.estimator:
+        if self.mesh is None:
             return obs, None
-        from ropotter_core.estimator.estimator import MeshEstimator
-        from ropotter_core.perception import slab_points
-
-        slab = slab_points(obs.points)[0]
-        est = None
-        if self.estimator is None:
-            try:
-                self.estimator = MeshEstimator(slab, finger=self.finger, t=obs.t)
-                est = self.estimator.estimate
-            except ValueError as e:  # too few section points yet: try at the next revolution
-                self._estimator_failed = str(e)
-        else:
-            est = self.estimator.step(slab, obs.finger_pose, obs.t)
-        if est is None:
-            return obs, None
-        flags = obs.flags + (() if est.ok else ("mesh_failed",))
-        return dataclasses.replace(obs, mesh_vertices=est.vertices, mesh_faces=est.faces, flags=flags), est
+        return self.mesh.update(obs)
 
     def _deliver(self, obs: Observation, pose: Pose, t: float) -> None:
         self.last_observation = obs

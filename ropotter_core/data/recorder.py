@@ -227,6 +227,7 @@ class Recorder:
         if obs.cross_section_mask is not None and obs.cross_section is not None:
             m = np.asarray(obs.cross_section_mask, bool)[: schema.CS_SIZE]
             cs_mask[: len(m)] &= m
+        # the session puts the boundary loop first, so a cut drops interior vertices only
         mesh, mesh_mask, truncated = _pad(obs.mesh_vertices, schema.MESH_SIZE)
         flags = tuple(obs.flags) + (("mesh_truncated",) if truncated else ()) + \
             (("no_mesh",) if obs.mesh_vertices is None else ())
@@ -259,6 +260,7 @@ class Recorder:
         b["t"].append(fr.t)
         b["index"].append(fr.index)
         b["tick"].append(self._n_ticks)
+        b["seq"].append(self._n_frames)
         b["T_W_C"].append(np.asarray(fr.T_W_C, dtype=np.float64))
         b["finger_pose"].append(pose7(pose))
         b["depth"].append(np.asarray(fr.depth, dtype=np.uint16))
@@ -301,11 +303,10 @@ class Recorder:
         fl = list(flags)
         if n > 1 and rate < schema.MIN_RATE_FRACTION * self.rate_hz:
             fl.append("low_rate")
-        if self._mesh_truncated:
-            fl.append("mesh_truncated")
         meta = {**self._meta, **final, "label": label, "flags": fl, "duration_s": dur, "rate_hz": rate,
                 "nominal_rate_hz": self.rate_hz, "overruns": self._overruns, "t_start": self._t_first,
-                "n_frames": self._n_frames, "cameras": sorted(self._frame_rows)}
+                "n_frames": self._n_frames, "cameras": sorted(self._frame_rows),
+                "obs_mesh_interior_cut": self._mesh_truncated}
         stage, self._stage = self._stage, None
         k = stage.commit(meta)
         self.last_episode = EpisodeInfo(k, n, self._n_obs, self._n_frames, dur, rate, self._overruns, label,
@@ -324,7 +325,7 @@ class Recorder:
         self.store.relabel(episode, label, note)
 
     def close(self) -> None:
-        """Discard an open take? No: flush it, so a later open recovers it as interrupted."""
+        """Flush an open take (not commit it): the next open for writing recovers it as interrupted."""
         if self._stage is not None:
             self.flush()
 

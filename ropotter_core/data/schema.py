@@ -42,7 +42,7 @@ TICK_KEYS: dict[str, tuple[tuple[int, ...], str]] = {
     "point_cloud": ((N_POINTS, 3), "float32"),
     "cross_section": ((CS_SIZE, 2), "float32"),  # (x, z), m
     "cross_section_mask": ((CS_SIZE,), "bool"),
-    "mesh_vertices": ((MESH_SIZE, 2), "float32"),  # (x, z), m
+    "mesh_vertices": ((MESH_SIZE, 2), "float32"),  # (x, z), m; boundary loop first, then interior
     "mesh_mask": ((MESH_SIZE,), "bool"),
 }
 
@@ -86,6 +86,7 @@ FRAME_KEYS: dict[str, tuple[tuple[int, ...] | None, str]] = {
     "t": ((), "float64"),
     "index": ((), "int64"),  # the camera's own frame counter
     "tick": ((), "int64"),  # episode-relative tick that delivered it
+    "seq": ((), "int64"),  # order in which perception saw the episode's frames (all cameras)
     "T_W_C": ((4, 4), "float64"),
     "finger_pose": ((7,), "float64"),  # robot state's finger pose at the frame's time (NaN: none)
     "depth": (None, "uint16"),  # (H, W), units of depth_scale

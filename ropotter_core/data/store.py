@@ -504,7 +504,7 @@ class StagingEpisode:
             self._frames[camera] = g
         g = self._frames[camera]
         # image arrays first, the small index arrays last: a frame counts once its "t" row exists
-        for k in ("depth", "color", "T_W_C", "finger_pose", "index", "tick", "t"):
+        for k in ("depth", "color", "T_W_C", "finger_pose", "index", "tick", "seq", "t"):
             g[k].append(np.asarray(block[k], dtype=schema.FRAME_KEYS[k][1]))
 
     def trim_frames(self) -> None:

@@ -1,0 +1,223 @@
+"""Headless replay: a recorded episode's raw streams back through perception and the estimator.
+
+The recorded camera frames (with the finger pose the session gave each one) are fed, in the order the
+session saw them (``frames/.../seq``), to a fresh ``Perception`` and ``MeshTracker``; nothing is
+re-rendered and no browser is involved. Every merged observation that comes out is compared with
+the one recorded at the same position in ``obs/``, stream by stream (points, cross-section, mesh
+vertices, times, coverage), and the perceived wheel angle with ``data/wheel_angle`` at the tick that
+delivered the frames. With a policy, each replayed observation is also given to it (with the recorded
+finger pose), and its first action is compared with what was commanded at that tick.
+
+Episodes recorded with frames off replay the recorded observations through the estimator (and the
+policy) only: ``mode`` says which happened.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ropotter_core.data.store import EpisodeStore
+from ropotter_core.types import CameraFrame, CameraIntrinsics, Observation, Pose
+
+BATCH = 32  # frames decoded per read
+
+
+@dataclass(frozen=True)
+class ReplayReport:
+    episode: int
+    mode: str  # "frames" (perception + estimator) or "observations" (estimator only)
+    n_frames: int
+    n_obs_recorded: int
+    n_obs_replayed: int
+    diffs: dict[str, float]  # per stream: max absolute difference (m, s or rad); 0.0 = identical
+    session_s: float
+    wall_s: float
+    policy_chunks: int = 0
+    policy_ms_mean: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.session_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    @property
+    def identical(self) -> bool:
+        return self.n_obs_recorded == self.n_obs_replayed and all(v == 0.0 for v in self.diffs.values())
+
+    def as_dict(self) -> dict:
+        return {"episode": self.episode, "mode": self.mode, "n_frames": self.n_frames,
+                "n_obs_recorded": self.n_obs_recorded, "n_obs_replayed": self.n_obs_replayed,
+                "identical": self.identical, "diffs": self.diffs, "session_s": self.session_s,
+                "wall_s": self.wall_s, "realtime_factor": self.realtime_factor,
+                "policy_chunks": self.policy_chunks, "policy_ms_mean": self.policy_ms_mean, **self.extra}
+
+
+def _pose(v: np.ndarray) -> Pose | None:
+    v = np.asarray(v, dtype=float)
+    return None if not np.all(np.isfinite(v)) else Pose(v[:3], v[3:])
+
+
+def _frame_stream(store: EpisodeStore, k: int):
+    """Yield (seq, tick, CameraFrame, finger Pose | None) over all cameras in recorded order."""
+    cams = store.frame_cameras(k)
+    heads = []
+    for cam in cams:
+        g = store.frames_group(k, cam)
+        a = dict(g.attrs)
+        K = a["intrinsics"]
+        intr = CameraIntrinsics(int(K["width"]), int(K["height"]), K["fx"], K["fy"], K["cx"], K["cy"])
+        small = store.read_frames(k, cam, ["seq", "tick", "t", "index", "T_W_C", "finger_pose"])
+        heads.append((cam, g, intr, float(a["depth_scale"]), small))
+    order = sorted((int(s), ci, j) for ci, h in enumerate(heads) for j, s in enumerate(h[4]["seq"]))
+    cache: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
+    for seq, ci, j in order:
+        cam, g, intr, scale, small = heads[ci]
+        start, depth, color = cache.get(ci, (-1, None, None))
+        if depth is None or not (start <= j < start + len(depth)):
+            start = j
+            depth = np.asarray(g["depth"][j: j + BATCH])
+            color = np.asarray(g["color"][j: j + BATCH])
+            cache[ci] = (start, depth, color)
+        fr = CameraFrame(cam, depth[j - start], scale, color[j - start], intr, small["T_W_C"][j],
+                         float(small["t"][j]), int(small["index"][j]))
+        yield seq, int(small["tick"][j]), fr, _pose(small["finger_pose"][j])
+
+
+def _recorded_obs(store: EpisodeStore, k: int) -> dict[str, np.ndarray]:
+    return store.read_obs(k)
+
+
+def _obs_row(obs: Observation) -> dict[str, np.ndarray]:
+    from ropotter_core.data import schema
+    from ropotter_core.data.recorder import _pad
+
+    cs, cs_mask, _ = _pad(obs.cross_section, schema.CS_SIZE)
+    if obs.cross_section_mask is not None and obs.cross_section is not None:
+        cs_mask[: len(obs.cross_section_mask)] &= np.asarray(obs.cross_section_mask, bool)[: schema.CS_SIZE]
+    mesh, mesh_mask, _ = _pad(obs.mesh_vertices, schema.MESH_SIZE)
+    return {"t": np.float64(obs.t), "points": np.asarray(obs.points, np.float32), "cross_section": cs,
+            "cross_section_mask": cs_mask, "mesh_vertices": mesh, "mesh_mask": mesh_mask,
+            "coverage": np.float32(obs.coverage)}
+
+
+def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape:
+        return float("inf")
+    if a.dtype == bool:
+        return float(np.count_nonzero(a != b))
+    d = np.abs(a.astype(np.float64) - b.astype(np.float64))
+    d = np.where(np.isnan(a.astype(float)) & np.isnan(b.astype(float)), 0.0, d)
+    return float(np.nanmax(d)) if d.size else 0.0
+
+
+def replay_episode(
+    store: EpisodeStore, k: int = 0, policy: Any = None, estimator: bool = True, finger: Any = None,
+    progress: bool = False,
+) -> ReplayReport:
+    """Replay episode ``k`` of ``store`` headless and deterministically; see the module docstring."""
+    from ropotter_core.perception import Perception, PerceptionConfig
+    from ropotter_core.session import MeshTracker
+    from ropotter_core.types import FingerGeometry
+
+    ep = store.episode(k)
+    finger = finger or FingerGeometry()
+    rec = _recorded_obs(store, k)
+    ticks = store.read_ticks(k, ["t", "wheel_angle", "wheel_angle_valid", "ee_pose", "action", "obs_row"])
+    n_rec = len(rec["t"])
+    mesh = MeshTracker(finger) if estimator else None
+    if hasattr(policy, "reset"):
+        policy.reset()
+    cams = store.frame_cameras(k)
+    mode = "frames" if cams else "observations"
+    replayed: list[dict[str, np.ndarray]] = []
+    obs_ticks: list[int] = []
+    angle_diff = 0.0
+    pol_ms: list[float] = []
+    act_err: list[float] = []
+    n_frames = 0
+
+    def on_obs(obs: Observation, tick: int) -> None:
+        if mesh is not None:
+            obs, _ = mesh.update(obs)
+        replayed.append(_obs_row(obs))
+        obs_ticks.append(tick)
+        if policy is not None:
+            pose = _pose(ticks["ee_pose"][min(tick, len(ticks["t"]) - 1)])
+            chunk = policy.act(obs, pose, float(ticks["t"][min(tick, len(ticks["t"]) - 1)]))
+            pol_ms.append(chunk.inference_ms)
+            a0 = chunk.targets[0].pose.position
+            act_err.append(float(np.linalg.norm(a0 - ticks["action"][min(tick, len(ticks["t"]) - 1)][:3])))
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=None, desc=f"replay episode {ep.index}", unit="frame")
+    t0 = time.perf_counter()
+    if mode == "frames":
+        perc = Perception(PerceptionConfig(finger=finger))
+        last_tick = None
+        for _, tick, fr, pose in _frame_stream(store, k):
+            if last_tick is not None and tick != last_tick:
+                angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
+            last_tick = tick
+            res = perc.process(fr, pose)
+            n_frames += 1
+            if bar is not None:
+                bar.update(1)
+            if res.observation is not None:
+                on_obs(res.observation, tick)
+        if last_tick is not None:
+            angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
+    else:
+        for i in range(n_rec):
+            m = rec["mesh_mask"][i]
+            cs_m = rec["cross_section_mask"][i]
+            obs = Observation(points=rec["points"][i].astype(np.float64), t=float(rec["t"][i]),
+                              finger_pose=_pose(rec["finger_pose"][i]),
+                              cross_section=rec["cross_section"][i].astype(np.float64), cross_section_mask=cs_m,
+                              coverage=float(rec["coverage"][i]), n_raw_points=int(rec["n_raw_points"][i]))
+            on_obs(obs, int(rec["tick"][i]))
+            if bar is not None:
+                bar.update(1)
+            del m
+    wall = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    n = min(n_rec, len(replayed))
+    diffs: dict[str, float] = {}
+    keys = ["mesh_vertices", "mesh_mask"] if mode == "observations" else \
+        ["t", "points", "cross_section", "cross_section_mask", "mesh_vertices", "mesh_mask", "coverage"]
+    for key in keys:
+        d = 0.0
+        for i in range(n):
+            a, b = replayed[i][key], rec[key][i]
+            if key == "mesh_vertices":  # padding is arbitrary: compare real vertices only
+                a = np.where(replayed[i]["mesh_mask"][:, None], a, 0)
+                b = np.where(rec["mesh_mask"][i][:, None], b, 0)
+            d = max(d, _max_diff(a, b))
+        diffs[key] = d
+    if mode == "frames":
+        diffs["obs_tick"] = float(max((abs(obs_ticks[i] - int(rec["tick"][i])) for i in range(n)), default=0))
+        diffs["wheel_angle"] = float(angle_diff)
+    t = ticks["t"]
+    session_s = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+    extra = {}
+    if act_err:
+        extra["policy_first_action_vs_recorded_mm_mean"] = float(np.mean(act_err) * 1e3)
+    return ReplayReport(ep.index, mode, n_frames, n_rec, len(replayed), diffs, session_s, wall,
+                        len(pol_ms), float(np.mean(pol_ms)) if pol_ms else None, extra)
+
+
+def _angle_diff(angle: float | None, ticks: dict[str, np.ndarray], tick: int) -> float:
+    if tick >= len(ticks["t"]):
+        return 0.0
+    valid = bool(ticks["wheel_angle_valid"][tick])
+    if angle is None or not valid:
+        return 0.0 if (angle is None) == (not valid) else float("inf")
+    return abs(float(np.float32(angle)) - float(ticks["wheel_angle"][tick]))
