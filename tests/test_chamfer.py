@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from ropotter_core.eval.chamfer import bcd, bcd_mm, nn_distances, ucd, ucd_mm
+from ropotter_core.eval.chamfer import bcd, bcd_mm, chamfer_mm, nn_distances, ucd, ucd_mm
 
 
 def brute_ucd(s, t):
@@ -35,6 +35,9 @@ def test_known_values_unsquared_and_mm():
     assert ucd_mm(t, s) == pytest.approx(1.0)
     assert bcd_mm(s, t) == pytest.approx(((1 + np.sqrt(10)) / 2 + 1) / 2)
     assert ucd(s, s) == 0.0
+    rep = chamfer_mm(s, t)
+    assert rep["ucd_ab_mm"] == pytest.approx(ucd_mm(s, t)) and rep["ucd_ba_mm"] == pytest.approx(1.0)
+    assert rep["bcd_mm"] == pytest.approx(bcd_mm(s, t))
 
 
 def test_2d_clouds_and_nn_distances():

@@ -185,6 +185,14 @@ def test_stopped_wheel_still_emits_flagged_observations():
     assert len(obs) == 1 and "incomplete_revolution" in obs[0].flags  # after max_window_s = 1 s
 
 
+def test_flush_emits_the_open_window_once():
+    perc = Perception()
+    feed(perc, 5)
+    rev = perc.flush()
+    assert rev is not None and "incomplete_revolution" in rev.observation.flags and rev.n_frames == 5
+    assert perc.last_observation is rev.observation and perc.flush() is None
+
+
 def test_same_frames_give_the_same_observation():
     a = [r.observation for r in feed(Perception(), 12, seed=3) if r.observation is not None]
     b = [r.observation for r in feed(Perception(), 12, seed=3) if r.observation is not None]

@@ -50,6 +50,15 @@ def bcd(a: np.ndarray, b: np.ndarray) -> float:
     return float(0.5 * (da.mean() + db.mean()))
 
 
+def chamfer_mm(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
+    """Both unidirectional distances and the BCD of clouds in metres, in millimetres, one tree each."""
+    pa, pb = _pair(a, b)
+    da, _ = cKDTree(pb).query(pa)
+    db, _ = cKDTree(pa).query(pb)
+    u_ab, u_ba = 1e3 * float(da.mean()), 1e3 * float(db.mean())
+    return {"ucd_ab_mm": u_ab, "ucd_ba_mm": u_ba, "bcd_mm": 0.5 * (u_ab + u_ba)}
+
+
 def ucd_mm(source: np.ndarray, target: np.ndarray) -> float:
     """``ucd`` of clouds in metres, reported in millimetres."""
     return 1e3 * ucd(source, target)

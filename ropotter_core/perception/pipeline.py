@@ -95,6 +95,13 @@ class Perception:
         self.n_frames = 0
         self.n_rejected = 0
 
+    def flush(self) -> Revolution | None:
+        """Emit the open window now (end of a session or replay), flagged ``incomplete_revolution``."""
+        rev = self.merger.flush()
+        if rev is not None:
+            self.last_observation = rev.observation
+        return rev
+
     @property
     def wheel_angle(self) -> float | None:
         """The latest measured wheel angle (rad, unwrapped), None before the first."""
