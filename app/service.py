@@ -742,6 +742,8 @@ class CellService:
         def job() -> None:  # in the loop thread, between ticks: never races cell.step
             try:
                 self._cell.reset(mass_kg=float(mass_kg))
+                if self._perception is not None:  # queued before any tick of the new lump
+                    self._submit(self._perception.reset)
             except Exception as e:
                 err.append(e)
             finally:
@@ -755,8 +757,6 @@ class CellService:
             job()
         if err:
             raise err[0]
-        if self._perception is not None:
-            self._submit(self._perception.reset)
         with self._lock:
             self._task, self._mass = task, float(mass_kg)
             self._estimator = None

@@ -1,0 +1,164 @@
+"""The cell service on the real pieces: loop thread, browser teleop, e-stop, recording, clay reset."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from test_console_harness import wait_until
+
+from app.service import CellService, NotOperator, ServiceConfig
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory):
+    root = tmp_path_factory.mktemp("svc")
+    s = CellService(ServiceConfig(sessions_dir=root / "sessions", checkpoints_dir=root / "checkpoints"))
+    s.start()
+    if s._loop is None:
+        pytest.skip(f"control loop unavailable: {s.state_dict()['errors']}")
+    wait_until(lambda: s.snapshot().finger_position is not None, 30, what="first tick")
+    s.arbiter.request("op")
+    yield s
+    s.stop()
+
+
+class _Pad:
+    """Sends browser teleop messages like the page does, with increasing seq numbers."""
+
+    def __init__(self, svc, client="op"):
+        self.svc, self.client, self.seq = svc, client, 0
+
+    def send(self, deadman=True, **axes):
+        msg = {"type": "teleop", "seq": self.seq, "client_t": time.time(), "axes": axes, "buttons": [], "deadman": deadman}
+        self.seq += 1
+        return self.svc.teleop(msg, self.client)
+
+    def push(self, until, timeout=20.0, **axes):
+        """Keep sending (25 Hz) until `until()` holds."""
+        deadline = time.monotonic() + timeout
+        while not until():
+            assert time.monotonic() < deadline, "the finger did not get there"
+            self.send(**axes)
+            time.sleep(0.04)
+
+
+def _x(svc):
+    return float(svc.snapshot().finger_position[0])
+
+
+def test_components_report_and_loop_runs(svc):
+    st = svc.state_dict()
+    assert st["loop"]["running"]
+    for c in svc.component_list():
+        assert c.available or c.detail
+    assert st["finger_position"][2] > 0.05  # parked above the clay, not inside it
+
+
+def test_teleop_moves_estop_halts_and_latches(svc):
+    pad = _Pad(svc)
+    x0 = _x(svc)
+    pad.push(lambda: _x(svc) > x0 + 0.01, lx=1.0)
+    svc.trigger_estop("test")
+    wait_until(lambda: svc.estopped, what="latch")
+    time.sleep(0.2)
+    x_stop = _x(svc)
+    acks = [pad.send(lx=1.0) for _ in range(10)]
+    for _ in range(10):
+        time.sleep(0.04)
+        pad.send(lx=1.0)
+    assert all(not a["accepted"] and "e-stop" in a["reason"] for a in acks)
+    assert abs(_x(svc) - x_stop) < 1e-3, "the arm moved while the e-stop was latched"
+    assert svc.estopped and svc.state_dict()["estop_reason"] == "test"
+    with pytest.raises(NotOperator):
+        svc.reset_estop("someone-else")
+    assert svc.estopped
+    svc.reset_estop("op")
+    assert not svc.estopped
+    pad.push(lambda: _x(svc) < x_stop - 0.005, lx=-1.0)
+
+
+def test_disconnect_mid_teleop_holds(svc):
+    pad = _Pad(svc)
+    x0 = _x(svc)
+    pad.push(lambda: _x(svc) > x0 + 0.005, lx=1.0)
+    pad.send(lx=1.0)  # the last message says "keep moving" ...
+    svc.teleop_disconnected("op")  # ... and the browser goes away
+    time.sleep(0.3)
+    x1 = _x(svc)
+    time.sleep(0.5)
+    assert abs(_x(svc) - x1) < 1e-4, "the arm kept moving after the browser disconnected"
+
+
+def test_deadman_released_holds(svc):
+    pad = _Pad(svc)
+    for _ in range(5):
+        pad.send(deadman=False, lx=1.0)
+        time.sleep(0.04)
+    x1 = _x(svc)
+    for _ in range(10):
+        pad.send(deadman=False, lx=1.0)
+        time.sleep(0.04)
+    assert abs(_x(svc) - x1) < 1e-4
+
+
+def test_watcher_cannot_teleop(svc):
+    with pytest.raises(NotOperator):
+        _Pad(svc, client="watcher").send(lx=1.0)
+
+
+def test_bad_teleop_message_is_a_clear_error(svc):
+    with pytest.raises(ValueError, match="axis lx"):
+        svc.teleop({"type": "teleop", "seq": 10_000, "client_t": 0.0, "axes": {"lx": 7}, "deadman": True}, "op")
+
+
+def test_record_stop_label_puts_an_episode_on_disk(svc):
+    if not svc.available("recorder"):
+        pytest.skip(svc.components["recorder"].detail)
+    from ropotter_core.data import EpisodeStore
+
+    with pytest.raises(NotOperator):
+        svc.start_recording("demo_test", "watcher")
+    name = svc.start_recording("demo_test", "op")
+    assert name == "demo_test.zarr" and svc.state_dict()["recording"]["active"]
+    with pytest.raises(ValueError, match="already recording"):
+        svc.start_recording("demo_test", "op")
+    wait_until(lambda: svc.state_dict()["recording"]["ticks"] >= 10, 30, what="ticks recorded")
+    msg = svc.stop_recording("op")
+    assert msg.startswith("episode 0 saved in demo_test.zarr")
+    svc.label("success", client="op")
+    store = EpisodeStore.open(svc.config.sessions_dir / name, "r")
+    assert store.n_episodes == 1 and store.episodes[0]["label"] == "success"
+    assert store.episode_ends[0] >= 10
+    # a discarded take leaves nothing behind
+    svc.start_recording("demo_test", "op")
+    wait_until(lambda: svc.state_dict()["recording"]["ticks"] >= 3, 30, what="ticks")
+    svc.discard_recording("op")
+    assert EpisodeStore.open(svc.config.sessions_dir / name, "r").n_episodes == 1
+    with pytest.raises(ValueError, match="not recording"):
+        svc.stop_recording("op")
+    sessions = svc.sessions()
+    assert sessions[0]["name"] == name and sessions[0]["episodes"] == 1 and sessions[0]["labels"] == ["success"]
+
+
+def test_reset_clay_changes_mass_and_refuses_bad_input(svc):
+    if svc._cell is None:
+        pytest.skip(svc.components["cell"].detail)
+    def volume_after_next_ticks():
+        seq = svc.snapshot().seq
+        wait_until(lambda: svc.snapshot().seq > seq + 1, what="two more ticks")
+        return svc.snapshot().clay.volume
+
+    svc.reset_clay(0.25, "tall", "op")
+    v25 = volume_after_next_ticks()
+    st = svc.state_dict()
+    assert st["task"] == "tall" and st["mass_kg"] == pytest.approx(0.25)
+    with pytest.raises(ValueError, match="mass_kg"):
+        svc.reset_clay(-1.0, "wide", "op")
+    with pytest.raises(ValueError, match="task"):
+        svc.reset_clay(0.3, "vase", "op")
+    assert svc.state_dict()["task"] == "tall"  # unchanged by the refused calls
+    svc.reset_clay(0.35, "wide", "op")
+    assert volume_after_next_ticks() == pytest.approx(v25 * 0.35 / 0.25, rel=0.01)
+    assert np.isfinite(svc.snapshot().clay.outer_diameter)
