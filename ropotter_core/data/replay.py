@@ -39,6 +39,9 @@ class ReplayReport:
     policy_chunks: int = 0
     policy_ms_mean: float | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    # frames mode re-runs everything from the same bytes: exact. Observation mode starts from the
+    # float32-stored clouds, so the estimator sees inputs rounded by ~1e-9 m: allow a micrometre.
+    tolerance: float = 0.0
 
     @property
     def realtime_factor(self) -> float:
@@ -46,13 +49,13 @@ class ReplayReport:
 
     @property
     def identical(self) -> bool:
-        return self.n_obs_recorded == self.n_obs_replayed and all(v == 0.0 for v in self.diffs.values())
+        return self.n_obs_recorded == self.n_obs_replayed and all(v <= self.tolerance for v in self.diffs.values())
 
     def as_dict(self) -> dict:
         return {"episode": self.episode, "mode": self.mode, "n_frames": self.n_frames,
                 "n_obs_recorded": self.n_obs_recorded, "n_obs_replayed": self.n_obs_replayed,
                 "identical": self.identical, "diffs": self.diffs, "session_s": self.session_s,
-                "wall_s": self.wall_s, "realtime_factor": self.realtime_factor,
+                "wall_s": self.wall_s, "realtime_factor": self.realtime_factor, "tolerance": self.tolerance,
                 "policy_chunks": self.policy_chunks, "policy_ms_mean": self.policy_ms_mean, **self.extra}
 
 
@@ -211,7 +214,8 @@ def replay_episode(
     if act_err:
         extra["policy_first_action_vs_recorded_mm_mean"] = float(np.mean(act_err) * 1e3)
     return ReplayReport(ep.index, mode, n_frames, n_rec, len(replayed), diffs, session_s, wall,
-                        len(pol_ms), float(np.mean(pol_ms)) if pol_ms else None, extra)
+                        len(pol_ms), float(np.mean(pol_ms)) if pol_ms else None, extra,
+                        tolerance=0.0 if mode == "frames" else 1e-6)
 
 
 def _angle_diff(angle: float | None, ticks: dict[str, np.ndarray], tick: int) -> float:

@@ -1,0 +1,72 @@
+"""Headless replay of a session recorded by the project's own tools: deterministic, drift detected."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ropotter_core.data.recorder import Recorder
+from ropotter_core.data.replay import replay_episode
+from ropotter_core.data.store import EpisodeStore
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A 3 s expert session (wide, 300 g) recorded with raw frames through Session + Recorder."""
+    from ropotter_core.demos.expert import BowlExpert, ExpertConfig
+    from ropotter_core.session import Session, SessionConfig
+
+    p = tmp_path_factory.mktemp("replay") / "session.zarr"
+    rec = Recorder(p, frames=True)
+    ex = BowlExpert(ExpertConfig(task="wide", mass_kg=0.3), seed=5)
+    s = Session(SessionConfig(task="wide", mass_kg=0.3, seed=5), input_source=ex, recorder=rec)
+    rec.start("wide", 0.3, seed=5, source="expert")
+    s.run(seconds=3.0)
+    info = rec.stop()
+    assert info.n_obs >= 7 and info.n_frames >= 140
+    return p
+
+
+def test_replay_reproduces_every_stream_exactly(recorded):
+    st = EpisodeStore.open(recorded)
+    r = replay_episode(st, 0)
+    assert r.mode == "frames" and r.n_frames == st.episodes[0]["n_frames"]
+    assert r.n_obs_replayed == r.n_obs_recorded >= 7
+    assert r.identical, r.diffs
+    assert set(r.diffs) >= {"points", "cross_section", "mesh_vertices", "wheel_angle", "t"}
+    o = st.read_obs(0, ["mesh_mask"])
+    assert o["mesh_mask"].any(axis=1)[1:].all()  # the estimator ran on the recorded session
+
+
+def test_replay_fails_when_outputs_drift(recorded, tmp_path):
+    import shutil
+
+    import zarr
+
+    p = tmp_path / "drift.zarr"
+    shutil.copytree(recorded, p)
+    g = zarr.open_group(str(p), mode="r+")
+    d = g["frames/episode_0/top/depth"]
+    img = np.asarray(d[20])
+    d[20] = np.where(img > 0, img + 30, 0).astype(np.uint16)  # 3 mm deeper in one top frame
+    r = replay_episode(EpisodeStore.open(p), 0)
+    assert not r.identical and r.diffs["points"] > 0
+
+
+def test_replay_cli_json_and_observation_mode(recorded, tmp_path, capsys):
+    import json
+
+    from app.cli import main
+
+    assert main(["replay", str(recorded), "--episode", "0", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["identical"] and out["realtime_factor"] > 0
+    # an episode without raw frames replays its observations through the estimator
+    st = EpisodeStore.open(recorded)
+    dst = EpisodeStore.create(tmp_path / "noframes.zarr")
+    dst.import_episode(st, 0)
+    import shutil
+
+    shutil.rmtree(tmp_path / "noframes.zarr" / "frames" / "episode_0")
+    r = replay_episode(EpisodeStore.open(tmp_path / "noframes.zarr"), 0)
+    assert r.mode == "observations" and r.identical, r.diffs
