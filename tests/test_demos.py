@@ -1,0 +1,85 @@
+"""The scripted expert (closed loop on perceived observations, through the safety layer) and demo planning."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ropotter_core.demos.expert import BowlExpert, ExpertConfig
+from ropotter_core.demos.generate import plan_demos
+from ropotter_core.types import Observation, Pose
+
+
+def _bowl_cloud(od: float, h: float, t: float) -> Observation:
+    """A perceived cloud of a cylinder-walled bowl (points on its outer wall and rim)."""
+    rng = np.random.default_rng(int(t * 100))
+    phi = rng.uniform(0, 2 * np.pi, 1024)
+    z = rng.uniform(0, h, 1024)
+    return Observation(points=np.column_stack([od / 2 * np.cos(phi), od / 2 * np.sin(phi), z]), t=t)
+
+
+def _drive(ex: BowlExpert, clouds, seconds: float) -> list:
+    """Poll the expert at 25 Hz, feeding it one observation per revolution from ``clouds(t)``."""
+    out, p = [], Pose(np.array([0.0, 0.0, 0.13]))
+    for k in range(1, int(seconds * 25)):
+        t = k / 25
+        if k % 8 == 0:
+            ex.observe(clouds(t))
+        tg = ex.poll(p, t)
+        out.append(tg)
+        p = tg.pose
+        if ex.done:
+            break
+    return out
+
+
+def test_expert_stops_when_the_perceived_bowl_meets_the_goal():
+    ex = BowlExpert(ExpertConfig(task="wide", mass_kg=0.3), seed=0)
+    targets = _drive(ex, lambda t: _bowl_cloud(0.1, 0.06, t), 40.0)
+    assert ex.done and ex.passes == 0 and not ex.report().missed
+    assert all(tg.source == "expert" for tg in targets)
+    assert ex.phases[:2] == ["approach", "open"]
+
+
+def test_expert_keeps_lifting_while_the_perceived_wall_is_low_and_flags_a_miss():
+    ex = BowlExpert(ExpertConfig(task="tall", mass_kg=0.3, max_passes=3), seed=1)
+    _drive(ex, lambda t: _bowl_cloud(0.07, 0.04, t), 80.0)
+    rep = ex.report()
+    assert ex.done and ex.passes == 3 and "inside" in ex.phases
+    assert rep.missed and abs(rep.final_height - 0.04) < 1e-3  # its own measure, not ground truth
+
+
+def test_expert_style_varies_by_seed_and_is_deterministic():
+    a, b, c = (BowlExpert(ExpertConfig(), seed=s).style for s in (3, 3, 4))
+    assert a == b and a != c
+    ta = _drive(BowlExpert(ExpertConfig(), seed=3), lambda t: _bowl_cloud(0.09, 0.05, t), 5.0)
+    tb = _drive(BowlExpert(ExpertConfig(), seed=3), lambda t: _bowl_cloud(0.09, 0.05, t), 5.0)
+    assert np.array_equal([x.pose.position for x in ta], [x.pose.position for x in tb])
+
+
+def test_plan_demos_masses_and_seeds():
+    specs = plan_demos("wide", 40, 0.3, 0.02, seed=10)
+    m = np.array([s.mass_kg for s in specs])
+    assert len(specs) == 40 and m.min() >= 0.28 and m.max() <= 0.32 and m.std() > 0.005
+    assert [s.seed for s in specs] == list(range(10, 50))
+    assert plan_demos("wide", 40, 0.3, 0.02, seed=10) == specs
+    with pytest.raises(ValueError, match="task"):
+        plan_demos("vase", 1, 0.3)
+    with pytest.raises(ValueError, match="outside"):
+        plan_demos("wide", 1, 0.05)
+
+
+def test_expert_runs_through_the_session_and_its_safety_layer():
+    from ropotter_core.session import Session, SessionConfig
+
+    ex = BowlExpert(ExpertConfig(task="wide", mass_kg=0.25), seed=2)
+    s = Session(SessionConfig(task="wide", mass_kg=0.25, seed=2, estimator=False), input_source=ex)
+    ticks = []
+    s.run(seconds=2.0, progress=ticks.append)
+    cmds = [t.record.command for t in ticks if t.record.command is not None]
+    assert cmds and all(c.source == "expert" for c in cmds)
+    assert len(ex.measures) >= 4  # it saw the perceived observations
+    safety = s.loop.safety
+    assert all(not safety.violations(c.pose) for c in cmds)
+    steps = np.linalg.norm(np.diff([c.pose.position for c in cmds], axis=0), axis=1)
+    assert steps.max() <= safety.config.max_step + 1e-9
