@@ -16,6 +16,16 @@ from ropotter_core.types import Observation, Policy, Pose
 TINY = dict(down_dims=(16, 32))
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Tests share 2 cores with other jobs: one intra-op thread avoids OpenMP spin-waiting on a busy core
+    (measured here 8x faster per training step under load than 2 threads)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     return write_synthetic_dataset(
@@ -31,7 +41,7 @@ def trained(store, tmp_path_factory):
         "2d",
         out,
         PolicyConfig(encoder="2d", **TINY),
-        TrainConfig(batch_size=16, steps=120, lr=1e-3, warmup_steps=10, checkpoint_every=50),
+        TrainConfig(batch_size=16, steps=80, lr=2e-3, warmup_steps=10, checkpoint_every=50),
         progress=False,
     )
     return res, out
@@ -52,7 +62,7 @@ def _obs(store, row=0):
 
 def test_tiny_training_lowers_the_loss(trained):
     res, out = trained
-    assert res.steps == 120
+    assert res.steps == 80
     # fixed samples, fixed noise, evenly spread steps: the same measurement before and after
     assert res.eval_loss_end < 0.5 * res.eval_loss_start, (res.eval_loss_start, res.eval_loss_end)
     assert np.mean(res.losses[-20:]) < np.mean(res.losses[:20])
@@ -156,17 +166,17 @@ def test_resume_continues_and_refuses_other_data(trained, store, tmp_path):
         store,
         "2d",
         out,
-        train_cfg=TrainConfig(batch_size=16, steps=130, lr=1e-3, warmup_steps=10),
+        train_cfg=TrainConfig(batch_size=16, steps=90, lr=2e-3, warmup_steps=10),
         resume=True,
         progress=False,
     )
-    assert more.steps == 130 and len(more.losses) == 130
-    assert more.losses[:120] == pytest.approx(res.losses)
+    assert more.steps == 90 and len(more.losses) == 90
+    assert more.losses[:80] == pytest.approx(res.losses)
     other = write_synthetic_dataset(tmp_path / "other.zarr", n_episodes=2, ticks_per_episode=32, seed=5)
     with pytest.raises(ValueError, match="hash differs"):
-        train(other, "2d", out, train_cfg=TrainConfig(steps=140), resume=True, progress=False)
+        train(other, "2d", out, train_cfg=TrainConfig(steps=100), resume=True, progress=False)
     with pytest.raises(ValueError, match="expected 'dp3'"):
-        train(store, "dp3", out, train_cfg=TrainConfig(steps=140), resume=True, progress=False)
+        train(store, "dp3", out, train_cfg=TrainConfig(steps=100), resume=True, progress=False)
 
 
 def test_dataset_missing_keys_or_wrong_schema_is_a_clear_error(tmp_path):
@@ -198,3 +208,37 @@ def test_samples_follow_the_schema_alignment(tmp_path):
     np.testing.assert_array_equal(
         s.obs_index[:4], [[0, 0], [0, 1], [1, 2], [3, 3]]
     )  # no history across episodes
+
+
+def test_episode_selection_by_task_and_label_and_uncommitted_tail(tmp_path):
+    import zarr
+
+    p = write_synthetic_dataset(tmp_path / "m.zarr", n_episodes=3, ticks_per_episode=16)
+    root = zarr.open_group(str(p), mode="r+")
+    root.attrs["episodes"] = [{"task": "wide"}, {"task": "tall"}, {"task": "wide"}]
+    root.attrs["labels"] = ["success", "success", "failure"]
+    assert load_samples(p, "dp3").n_episodes == 2  # the failure is left out
+    assert load_samples(p, "dp3", task="wide").n_episodes == 1
+    assert load_samples(p, "dp3", labels=("success", "failure")).n_episodes == 3
+    with pytest.raises(ValueError, match="unknown episode labels"):
+        load_samples(p, "dp3", labels=("great",))
+    with pytest.raises(ValueError, match="no fresh observation ticks"):
+        load_samples(p, "dp3", task="tall", labels=("failure",))
+    full = load_samples(p, "2d", labels=("success", "failure"))
+    root["meta/episode_ends"][...] = [16, 32, 40]  # the last take not yet committed past row 40
+    assert len(load_samples(p, "2d", labels=("success", "failure"))) == len(full) - 1
+
+
+def test_policy_input_is_cut_like_the_recorder_writes_it():
+    from ropotter_core.policy.inference import observation_arrays
+
+    v = np.random.default_rng(0).normal(size=(schema.MESH_SIZE + 40, 2))
+    pts, mask = observation_arrays(Observation(points=np.zeros((5, 3)), t=0.0, mesh_vertices=v), "mesh")
+    assert pts.shape == (schema.MESH_SIZE, 2) and mask.all()
+    np.testing.assert_array_equal(pts, v[: schema.MESH_SIZE])
+    cs = v[:10]
+    m = np.arange(10) < 7
+    pts, mask = observation_arrays(
+        Observation(points=np.zeros((5, 3)), t=0.0, cross_section=cs, cross_section_mask=m), "2d"
+    )
+    assert mask.sum() == 7 and not pts[7:].any()

@@ -26,7 +26,7 @@ class NonFiniteActionError(ValueError):
     """The network produced an action that is NaN/inf or not a rotation: refused, never executed."""
 
 
-def _finite_array(name: str, a, shape_tail: tuple[int, ...], max_rows: int | None) -> np.ndarray:
+def _finite_array(name: str, a, shape_tail: tuple[int, ...]) -> np.ndarray:
     if a is None:
         raise ValueError(f"observation.{name} is missing; this policy's encoder needs it")
     a = np.asarray(a, dtype=np.float64)
@@ -34,24 +34,25 @@ def _finite_array(name: str, a, shape_tail: tuple[int, ...], max_rows: int | Non
         raise ValueError(
             f"observation.{name} must have shape (N, {', '.join(map(str, shape_tail))}), got {a.shape}"
         )
-    if max_rows is not None and a.shape[0] > max_rows:
-        raise ValueError(f"observation.{name} has {a.shape[0]} rows, at most {max_rows} allowed")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"observation.{name} contains NaN or inf")
     return a
 
 
 def observation_arrays(obs: Observation, encoder: str) -> tuple[np.ndarray, np.ndarray | None]:
-    """The encoder's input from an Observation: points (N, d) and a mask padded to the schema size."""
+    """The encoder's input from an Observation: points (N, d) and a mask padded to the schema size.
+
+    Fixed-size fields are cut and padded as ``data.recorder`` writes them (the first CS_SIZE / MESH_SIZE
+    rows), so the policy sees at run time what it was trained on."""
     if encoder == "dp3":
-        return _finite_array("points", obs.points, (3,), None), None
+        return _finite_array("points", obs.points, (3,))[: schema.N_POINTS], None
     if encoder == "2d":
         name, size, pts, mask = "cross_section", schema.CS_SIZE, obs.cross_section, obs.cross_section_mask
     elif encoder == "mesh":
         name, size, pts, mask = "mesh_vertices", schema.MESH_SIZE, obs.mesh_vertices, None
     else:
         raise ValueError(f"unknown encoder {encoder!r}")
-    p = _finite_array(name, pts, (2,), size)
+    p = _finite_array(name, pts, (2,))
     if mask is None:
         m = np.ones(p.shape[0], dtype=bool)
     else:
@@ -59,6 +60,7 @@ def observation_arrays(obs: Observation, encoder: str) -> tuple[np.ndarray, np.n
         if m.shape != (p.shape[0],):
             raise ValueError(f"observation.{name}_mask must have shape ({p.shape[0]},), got {m.shape}")
         m = m.astype(bool)
+    p, m = p[:size], m[:size]
     out = np.zeros((size, 2))
     out[: p.shape[0]] = np.where(m[:, None], p, 0.0)
     full = np.zeros(size, dtype=bool)

@@ -170,8 +170,12 @@ def train(
     train_cfg: TrainConfig | None = None,
     resume: bool = False,
     progress: bool = True,
+    task: str | None = None,
+    labels: tuple[str, ...] | None = None,
 ) -> TrainResult:
-    """Train a policy on the store at ``data``; writes checkpoints and the loss curve under ``out``."""
+    """Train a policy on the store at ``data``; writes checkpoints and the loss curve under ``out``.
+
+    ``task`` and ``labels`` pick the episodes (see ``dataset.select_episodes``)."""
     from diffusers.optimization import get_scheduler
     from diffusers.training_utils import EMAModel
     from tqdm import tqdm
@@ -196,7 +200,7 @@ def train(
         ckpt = load_checkpoint(out_dir / LATEST, encoder=encoder)
         pc = PolicyConfig.from_dict(dict(ckpt["config"]))
 
-    samples = load_samples(data, encoder, pc.horizon, pc.n_obs_steps)
+    samples = load_samples(data, encoder, pc.horizon, pc.n_obs_steps, task=task, labels=labels)
     if ckpt is not None and ckpt["dataset_hash"] != samples.dataset_hash:
         raise ValueError(
             f"--resume: {data} is not the dataset {out_dir / LATEST} was trained on (hash differs)"
@@ -246,6 +250,9 @@ def train(
             "normalizers": nz.state_dict(),
             "dataset_hash": samples.dataset_hash,
             "dataset_path": str(data),
+            "task": task,
+            "labels": list(labels) if labels is not None else None,
+            "n_episodes": samples.n_episodes,
             "n_samples": S,
             "step": step,
             "epoch": epoch,
