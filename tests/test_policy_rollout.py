@@ -97,22 +97,8 @@ def test_rollout_command_and_its_bad_input(store, tmp_path, capsys):
 
 
 def test_bench_policy_command_reports_each_encoder(capsys):
-    rc = main(
-        [
-            "bench",
-            "policy",
-            "--json",
-            "--reps",
-            "1",
-            "--train-steps",
-            "1",
-            "--batch-size",
-            "4",
-            "--encoders",
-            "2d",
-            "--no-reference",
-        ]
-    )
+    argv = "bench policy --json --reps 1 --train-steps 1 --batch-size 4 --encoders 2d --no-reference --threads 1"
+    rc = main(argv.split())
     assert rc == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     e = out["2d"]
