@@ -14,7 +14,9 @@ def _add_mesh(p: argparse.ArgumentParser) -> None:
     p.add_argument("--masses", default="0.30", help="comma-separated clay masses, kg")
     p.add_argument("--duration", type=float, default=60.0, help="seconds of bowl-making per session")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--quick", action="store_true", help="one short wide-bowl session (tests, smoke checks)")
+    p.add_argument("--source", choices=("cell", "ground-truth"), default="cell",
+                   help="cell: simulated cameras + perception (default); ground-truth: true sections, line of sight")
+    p.add_argument("--quick", action="store_true", help="one short (20 s) wide-bowl session (tests, smoke checks)")
     p.add_argument("--sessions", action="store_true", help="also print every session's rows")
 
 
@@ -26,10 +28,11 @@ def _run_mesh(args: argparse.Namespace) -> dict:
         masses = tuple(float(m) for m in args.masses.split(",") if m.strip())
     except ValueError as e:
         raise ValueError(f"--masses must be numbers in kg: {e}") from e
+    source = args.source.replace("-", "_")
     if args.quick:
-        cfg = MeshEvalConfig(tasks=("wide",), masses_kg=masses[:1], duration=20.0, seed=args.seed)
+        cfg = MeshEvalConfig(tasks=("wide",), masses_kg=masses[:1], duration=20.0, seed=args.seed, source=source)
     else:
-        cfg = MeshEvalConfig(tasks=tasks, masses_kg=masses, duration=args.duration, seed=args.seed)
+        cfg = MeshEvalConfig(tasks=tasks, masses_kg=masses, duration=args.duration, seed=args.seed, source=source)
     res = evaluate(cfg)
     out = {"source": res["source"]}
     out.update(res["table"])
@@ -40,7 +43,74 @@ def _run_mesh(args: argparse.Namespace) -> dict:
     return out
 
 
+def _add_policies(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoints", default=None, help="folder of METHOD_TASK/policy.pt (ropotter train --out layout)")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="METHOD:TASK=PATH",
+                   help="one checkpoint, e.g. dp3:wide=runs/dp3_wide/policy.pt (repeatable, overrides --checkpoints)")
+    p.add_argument("--demos", action="append", default=[], metavar="TASK=PATH",
+                   help="demonstration store per task (default: the checkpoints' training dataset)")
+    p.add_argument("--methods", default="dp3,2d,mesh", help="comma-separated: dp3, 2d, mesh")
+    p.add_argument("--tasks", default="wide,tall", help="comma-separated: wide, tall")
+    p.add_argument("--masses", default="250,300,350", help="comma-separated clay masses, g")
+    p.add_argument("--n", type=int, default=3, help="seeded rollouts per cell")
+    p.add_argument("--seconds", type=float, default=60.0, help="cell time per rollout, s")
+    p.add_argument("--seed", type=int, default=0, help="first rollout seed")
+    p.add_argument("--workers", type=int, default=2, help="rollout processes")
+    p.add_argument("--out", default=None, help="report folder (default reports/<date>)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out (finished rollouts are kept)")
+    p.add_argument("--clip-weights", default=None, help="open_clip weights (folder or file); env ROPOTTER_CLIP_WEIGHTS")
+    p.add_argument("--clip-model", default=None, help="architecture for a weights file (default ViT-B-32)")
+    p.add_argument("--clip-variant", default="scalar_rgb", choices=("scalar_rgb", "llvm_ad_rgb"), help="mitsuba variant")
+    p.add_argument("--render-size", type=int, default=224, help="CLIP render width and height, px")
+    p.add_argument("--render-spp", type=int, default=16, help="mitsuba samples per pixel")
+    p.add_argument("--mesh-table", default="full", choices=("full", "quick", "none"), help="Table I in the report")
+    p.add_argument("--mesh-duration", type=float, default=60.0, help="seconds per Table I session")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _run_policies(args: argparse.Namespace) -> dict:
+    import datetime
+    import shlex
+    import sys
+    from pathlib import Path
+
+    from ropotter_core.eval.policy_eval import PolicyEvalConfig
+    from ropotter_core.eval.suite import checkpoints_from_dir, run_policies_report
+    from ropotter_core.eval.voxel_render import RenderConfig
+
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    try:
+        masses = tuple(float(m) / 1e3 for m in args.masses.split(",") if m.strip())
+    except ValueError as e:
+        raise ValueError(f"--masses must be numbers in g: {e}") from e
+    ck = checkpoints_from_dir(args.checkpoints, methods, tasks)
+    for spec in args.checkpoint:
+        key, sep, path = spec.partition("=")
+        m, sep2, t = key.partition(":")
+        if not (sep and sep2 and path):
+            raise ValueError(f"--checkpoint must be METHOD:TASK=PATH, got {spec!r}")
+        ck[(m.strip(), t.strip())] = path.strip()
+    demos = {}
+    for spec in args.demos:
+        t, sep, path = spec.partition("=")
+        if not (sep and path):
+            raise ValueError(f"--demos must be TASK=PATH, got {spec!r}")
+        demos[t.strip()] = path.strip()
+    out = Path(args.out or f"reports/{datetime.date.today().isoformat()}")
+    cfg = PolicyEvalConfig(out=out, checkpoints=ck, demos=demos, methods=methods, tasks=tasks, masses_kg=masses,
+                           n=args.n, seconds=args.seconds, seed=args.seed, workers=args.workers, resume=args.resume,
+                           progress=not args.no_progress)
+    cmd = "ropotter " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["eval"] else None
+    commands = [cmd or f"ropotter eval policies --out {out}"]
+    return run_policies_report(cfg, commands, clip_weights=args.clip_weights, clip_model=args.clip_model,
+                               mesh=args.mesh_table, mesh_duration=args.mesh_duration,
+                               render_cfg=RenderConfig(variant=args.clip_variant, width=args.render_size,
+                                                        height=args.render_size, spp=args.render_spp))
+
+
 SUITES = {"mesh": ("RoPotter-Mesh reconstruction ablation (Table I)", _add_mesh, _run_mesh)}
+SUITES["policies"] = ("policies against the demonstrated bowls (Table II), Table I, CLIP", _add_policies, _run_policies)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

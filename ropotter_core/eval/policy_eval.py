@@ -1,0 +1,370 @@
+"""Table II of the paper, measured in our cell: every method x task x clay mass, N seeded rollouts each.
+
+Per cell (method, task, mass):
+
+* BCD (mm) from each rollout's final perceived cloud to *every* demonstrated final bowl of that task
+  (the paper's CD figure: one distribution per cell, the N x n_demos values pooled), and its median;
+* CLIP similarity: the cosine similarity of the rollout's re-rendered bowl to each demonstrated bowl's
+  render, averaged over the demos (``clip_score``), or skipped with the reason;
+* final outer diameter and height (the simulator's true clay) against the goal, and whether the bowl is
+  within ``tol_mm`` (5 mm) of both;
+* failures counted, never dropped: ``collapse`` (the clay's wall failed), ``stuck`` (no chunk was
+  planned, or the lump left the rollout essentially as it came), ``safety_stop`` (an e-stop latched or
+  the safety layer refused commands). A failed rollout still contributes its final bowl to the BCD.
+
+Rollouts are ``policy.rollout.run_rollout`` (the same closed loop as ``ropotter rollout``), one job per
+rollout through ``eval.sweep`` (parallel, resumable). Missing checkpoints, demonstrations of another
+task, missing CLIP weights: the affected cells carry the message and everything else is still made.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ropotter_core.eval.chamfer import bcd_mm
+from ropotter_core.eval.sweep import job_key, run_sweep
+
+METHODS: dict[str, str] = {"dp3": "DP3", "2d": "RoPotter-2D", "mesh": "RoPotter-Mesh"}
+TASKS: dict[str, tuple[float, float]] = {"wide": (0.100, 0.060), "tall": (0.070, 0.070)}
+FAILURES = ("collapse", "stuck", "safety_stop")
+STUCK_MM = 2.0  # a final bowl within this of the initial lump in OD and height was never shaped
+
+
+@dataclass(frozen=True)
+class PolicyEvalConfig:
+    out: Path
+    checkpoints: dict[tuple[str, str], str]  # (method, task) -> policy.pt
+    demos: dict[str, str] = field(default_factory=dict)  # task -> store (default: the checkpoint's dataset)
+    methods: tuple[str, ...] = tuple(METHODS)
+    tasks: tuple[str, ...] = tuple(TASKS)
+    masses_kg: tuple[float, ...] = (0.25, 0.30, 0.35)
+    n: int = 3
+    seconds: float = 60.0
+    seed: int = 0
+    workers: int = 2
+    resume: bool = False
+    tol_mm: float = 5.0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad or not self.methods:
+            raise ValueError(f"methods must be among {list(METHODS)}, got {list(self.methods)}")
+        bad = [t for t in self.tasks if t not in TASKS]
+        if bad or not self.tasks:
+            raise ValueError(f"tasks must be among {list(TASKS)}, got {list(self.tasks)}")
+        if not self.masses_kg or not all(np.isfinite(m) and 0.05 <= m <= 1.0 for m in self.masses_kg):
+            raise ValueError(f"masses must be within 50..1000 g, got {[m * 1e3 for m in self.masses_kg]}")
+        if not (isinstance(self.n, int) and self.n >= 1):
+            raise ValueError(f"n (rollouts per cell) must be a positive integer, got {self.n!r}")
+        if not (np.isfinite(self.seconds) and self.seconds > 0):
+            raise ValueError(f"seconds must be positive, got {self.seconds}")
+        if not (isinstance(self.workers, int) and self.workers >= 1):
+            raise ValueError(f"workers must be a positive integer, got {self.workers!r}")
+
+
+# ---------------------------------------------------------------------- inputs
+def check_checkpoint(path: str | None, method: str) -> tuple[dict | None, str | None]:
+    """(checkpoint summary, None) or (None, why it cannot be used)."""
+    if not path:
+        return None, f"no checkpoint given for {METHODS[method]}"
+    p = Path(path)
+    if not p.is_file():
+        return None, f"checkpoint {p} does not exist"
+    from ropotter_core.policy.checkpoint import load_checkpoint
+
+    try:
+        ck = load_checkpoint(p, encoder=method)
+    except (ValueError, RuntimeError, OSError, KeyError) as e:
+        return None, f"checkpoint {p}: {e}"
+    tc = ck.get("train_config") or {}
+    return {
+        "path": str(p), "encoder": ck["encoder"], "dataset_path": ck.get("dataset_path"),
+        "dataset_hash": ck.get("dataset_hash"), "step": ck.get("step"), "task": tc.get("task"),
+        "mtime": p.stat().st_mtime,
+    }, None
+
+
+@dataclass(frozen=True)
+class DemoSet:
+    task: str
+    path: str
+    episodes: tuple[int, ...]
+    masses_kg: tuple[float, ...]
+    clouds: tuple[np.ndarray, ...]  # final perceived cloud of each demonstrated bowl, m
+
+
+def load_demos(path: str | Path, task: str) -> DemoSet:
+    """The demonstrated final bowls of ``task`` in a store; ValueError when it holds none of that task."""
+    import zarr
+
+    from ropotter_core.policy.rollout import demonstrated_bowls
+
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"demonstrations {p} do not exist")
+    root = zarr.open_group(str(p), mode="r")
+    eps = list(root.attrs.get("episodes", []))
+    clouds = demonstrated_bowls(p)
+    if not eps:
+        raise ValueError(f"demonstrations {p} do not say which task their episodes are (no 'episodes' metadata)")
+    if len(eps) < len(clouds):
+        raise ValueError(f"demonstrations {p}: {len(eps)} episode records for {len(clouds)} episodes")
+    keep = [i for i, e in enumerate(eps[: len(clouds)]) if e.get("task") == task and e.get("label") != "failure"]
+    if not keep:
+        found = sorted({str(e.get("task")) for e in eps})
+        raise ValueError(f"demonstrations {p} hold no successful {task!r} bowls (tasks found: {found})")
+    return DemoSet(task, str(p), tuple(keep), tuple(float(eps[i].get("mass_kg", np.nan)) for i in keep),
+                   tuple(np.asarray(clouds[i], float) for i in keep))
+
+
+# ---------------------------------------------------------------------- one rollout (a sweep job)
+def classify_failures(res: dict) -> list[str]:
+    """Failure kinds of one rollout result (see the module docstring)."""
+    out = []
+    if res.get("collapsed"):
+        out.append("collapse")
+    lump = res.get("initial_od_mm"), res.get("initial_height_mm")
+    unchanged = None not in lump and (
+        abs(res["outer_diameter_mm"] - lump[0]) < STUCK_MM and abs(res["height_mm"] - lump[1]) < STUCK_MM
+    )
+    if res.get("chunks", 0) == 0 or unchanged:
+        out.append("stuck")
+    notes = res.get("safety_notes") or {}
+    if res.get("estopped") or any(k.startswith(("e-stop", "refused")) for k in notes):
+        out.append("safety_stop")
+    return out
+
+
+def rollout_job(job: dict) -> dict:
+    """Sweep job: load the checkpoint, roll it out in the simulated cell, return the summary + final cloud."""
+    from ropotter_core.cell import Cell, CellConfig
+    from ropotter_core.policy.inference import DiffusionPolicy
+    from ropotter_core.policy.rollout import RolloutConfig, run_rollout
+
+    lump = Cell(CellConfig(seed=job["seed"]))
+    lump.reset(mass_kg=job["mass_kg"])
+    s0 = lump.clay_state()
+    policy = DiffusionPolicy.from_checkpoint(job["checkpoint"], encoder=job["method"], seed=job["seed"])
+    cfg = RolloutConfig(task=job["task"], mass_kg=job["mass_kg"], seconds=job["seconds"], seed=job["seed"])
+    rep = run_rollout(policy, cfg, demos=None, needs_mesh=job["method"] == "mesh", progress=False)
+    out = rep.summary()
+    out["initial_od_mm"] = float(s0.outer_diameter) * 1e3
+    out["initial_height_mm"] = float(s0.height) * 1e3
+    # reported where the rollout exposes them; None otherwise (the report says which were observable)
+    out["collapsed"] = getattr(rep, "collapsed", None)
+    out["estopped"] = getattr(rep, "estopped", None)
+    out["final_points"] = np.zeros((0, 3), np.float32) if rep.final_points is None else np.asarray(rep.final_points, np.float32)
+    return out
+
+
+def plan_jobs(cfg: PolicyEvalConfig, usable: dict[tuple[str, str], dict]) -> list[dict]:
+    jobs = []
+    for (method, task), ck in sorted(usable.items()):
+        for m in cfg.masses_kg:
+            for i in range(cfg.n):
+                seed = cfg.seed + i
+                jobs.append({
+                    "key": job_key(method, task, f"{round(m * 1e3)}g", f"s{seed}"),
+                    "method": method, "task": task, "mass_kg": float(m), "seed": seed,
+                    "seconds": float(cfg.seconds), "checkpoint": ck["path"], "checkpoint_mtime": ck["mtime"],
+                })
+    return jobs
+
+
+# ---------------------------------------------------------------------- metrics
+def _stats(v: list[float]) -> dict:
+    if not v:
+        return {"n": 0, "median": None, "q1": None, "q3": None, "min": None, "max": None, "mean": None}
+    a = np.asarray(v, float)
+    return {"n": len(a), "median": float(np.median(a)), "q1": float(np.quantile(a, 0.25)),
+            "q3": float(np.quantile(a, 0.75)), "min": float(a.min()), "max": float(a.max()), "mean": float(a.mean())}
+
+
+def reference_bcd(demos: DemoSet) -> list[float]:
+    """BCD between every pair of distinct demonstrated bowls: the spread a perfect policy would still show."""
+    c = demos.clouds
+    return [bcd_mm(c[i], c[j]) for i in range(len(c)) for j in range(len(c)) if i < j]
+
+
+def cell_metrics(results: list[dict], demos: DemoSet | None, task: str, tol_mm: float) -> dict:
+    od_goal, h_goal = (1e3 * x for x in TASKS[task])
+    bcd_all: list[float] = []
+    per = []
+    fails = dict.fromkeys(FAILURES, 0)
+    within = 0
+    for r in results:
+        pts = r.get("final_points")
+        has_cloud = pts is not None and len(pts) > 0
+        b = [bcd_mm(pts, d) for d in demos.clouds] if (demos is not None and has_cloud) else []
+        bcd_all += b
+        kinds = classify_failures(r)
+        for k in kinds:
+            fails[k] += 1
+        ok = abs(r["outer_diameter_mm"] - od_goal) <= tol_mm and abs(r["height_mm"] - h_goal) <= tol_mm
+        within += ok
+        per.append({
+            "seed": r["seed"], "od_mm": r["outer_diameter_mm"], "height_mm": r["height_mm"],
+            "od_err_mm": r["outer_diameter_mm"] - od_goal, "height_err_mm": r["height_mm"] - h_goal,
+            "within_tol": bool(ok), "bcd_median_mm": float(np.median(b)) if b else None,
+            "failures": kinds, "chunks": r.get("chunks"), "observations": r.get("observations"),
+            "over_budget": r.get("over_budget"), "inference_ms_median": r.get("inference_ms_median"),
+            "clip": r.get("clip"),
+        })
+    n = len(results)
+    clips = [p["clip"] for p in per if p["clip"] is not None]
+    return {
+        "n": n, "bcd_mm": _stats(bcd_all), "bcd_values_mm": bcd_all,
+        "od_mm": _stats([p["od_mm"] for p in per]), "height_mm": _stats([p["height_mm"] for p in per]),
+        "od_err_mm_median": float(np.median([p["od_err_mm"] for p in per])) if per else None,
+        "height_err_mm_median": float(np.median([p["height_err_mm"] for p in per])) if per else None,
+        "within_tol": within, "within_tol_fraction": within / n if n else None,
+        "failures": fails, "clip": _stats(clips), "rollouts": per,
+    }
+
+
+# ---------------------------------------------------------------------- the whole table
+def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
+    """Run (or resume) the sweep and compute every cell. ``clip``: a ClipEmbedder or None (skipped)."""
+    problems: list[str] = []
+    usable: dict[tuple[str, str], dict] = {}
+    ck_info: dict[str, dict | str] = {}
+    for t in cfg.tasks:
+        for m in cfg.methods:
+            info, why = check_checkpoint(cfg.checkpoints.get((m, t)), m)
+            if why:
+                problems.append(f"{METHODS[m]} {t}: {why}")
+                ck_info[f"{m}_{t}"] = why
+            else:
+                usable[(m, t)] = info
+                ck_info[f"{m}_{t}"] = info
+    demos: dict[str, DemoSet] = {}
+    demo_err: dict[str, str] = {}
+    for t in cfg.tasks:
+        path = cfg.demos.get(t) or next(
+            (i["dataset_path"] for (m, tt), i in sorted(usable.items()) if tt == t and i.get("dataset_path")), None)
+        if not path:
+            demo_err[t] = f"no demonstrations given for {t} (--demos {t}=PATH) and no checkpoint names its dataset"
+        else:
+            try:
+                demos[t] = load_demos(path, t)
+            except (ValueError, KeyError, OSError) as e:
+                demo_err[t] = str(e)
+        if t in demo_err:
+            problems.append(f"{t}: {demo_err[t]} -- BCD and CLIP cannot be computed for {t}")
+    jobs = plan_jobs(cfg, usable)
+    sweep = run_sweep(jobs, cfg.out / "rollouts", "ropotter_core.eval.policy_eval:rollout_job", workers=cfg.workers,
+                      resume=cfg.resume, progress=cfg.progress, desc="eval policies")
+    for k, msg in sweep.failed.items():
+        problems.append(f"rollout {k} raised {msg}")
+    by_cell: dict[tuple[str, str, float], list[dict]] = {}
+    for j in jobs:
+        r = sweep.results.get(j["key"])
+        if r is not None:
+            r = dict(r, seed=j["seed"], key=j["key"])
+            by_cell.setdefault((j["method"], j["task"], j["mass_kg"]), []).append(r)
+    clip_info = _clip_scores(clip, render_cfg, demos, by_cell, cfg)
+    cells = []
+    for t in cfg.tasks:
+        for m in cfg.methods:
+            for mass in cfg.masses_kg:
+                rs = by_cell.get((m, t, float(mass)), [])
+                c = {"method": m, "label": METHODS[m], "task": t, "mass_g": round(mass * 1e3)}
+                if (m, t) not in usable:
+                    c["skipped"] = ck_info[f"{m}_{t}"]
+                c.update(cell_metrics(rs, demos.get(t), t, cfg.tol_mm))
+                cells.append(c)
+    reference = {}
+    for t, d in demos.items():
+        reference[t] = {"n_demos": len(d.clouds), "path": d.path, "bcd_mm": _stats(reference_bcd(d)),
+                        "bcd_values_mm": reference_bcd(d), "clip": clip_info.get("reference", {}).get(t)}
+    return {
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.__dict__.items() if k != "checkpoints"},
+        "checkpoints": ck_info, "demos": {t: {"path": d.path, "n": len(d.clouds), "masses_kg": d.masses_kg}
+                                          for t, d in demos.items()} | {t: e for t, e in demo_err.items()},
+        "cells": cells, "reference": reference, "clip": {k: v for k, v in clip_info.items() if k != "reference"},
+        "targets": targets(cells, cfg), "problems": problems,
+        "sweep": {"jobs": len(jobs), "ran": len(sweep.ran), "reused": len(sweep.reused), "failed": sweep.failed},
+        "observability": {
+            "collapse": "observed" if any(r.get("collapsed") is not None for rs in by_cell.values() for r in rs)
+            else "not exposed by run_rollout (RolloutReport has no collapsed flag): counted as 0",
+            "safety_stop": "from the safety layer's notes (e-stop latched / refused)",
+            "stuck": f"no chunk planned, or final OD and height within {STUCK_MM} mm of the initial lump",
+        },
+    }
+
+
+def _clip_scores(clip, render_cfg, demos, by_cell, cfg) -> dict:
+    """Render + embed demos and rollouts; write each rollout's score into its result dict as ``clip``."""
+    if clip is None:
+        return {"status": "skipped"}
+    from tqdm import tqdm
+
+    from ropotter_core.eval.voxel_render import RenderConfig, render_cloud
+
+    rc = render_cfg or RenderConfig()
+    rdir = cfg.out / "renders"
+    rdir.mkdir(parents=True, exist_ok=True)
+
+    def image(name: str, pts: np.ndarray) -> np.ndarray:
+        from PIL import Image
+
+        f = rdir / f"{name}.png"
+        if f.is_file():
+            return np.asarray(Image.open(f).convert("RGB"))
+        im = render_cloud(pts, rc)
+        tmp = f.with_name(f.name + ".tmp.png")
+        Image.fromarray(im).save(tmp)
+        tmp.replace(f)
+        return im
+
+    todo = [(f"demo_{t}_{e}", c) for t, d in demos.items() for e, c in zip(d.episodes, d.clouds, strict=True)]
+    todo += [(r["key"], r["final_points"]) for rs in by_cell.values() for r in rs if len(r["final_points"])]
+    imgs = {}
+    for name, pts in tqdm(todo, desc="render (mitsuba)", unit="bowl", disable=not cfg.progress):
+        imgs[name] = image(name, pts)
+    feats = dict(zip(imgs, clip.embed(list(imgs.values())), strict=True)) if imgs else {}
+    demo_feats = {t: np.stack([feats[f"demo_{t}_{e}"] for e in d.episodes]) for t, d in demos.items()}
+    for (_, t, _), rs in by_cell.items():
+        for r in rs:
+            f = feats.get(r["key"])
+            r["clip"] = float(np.mean(demo_feats[t] @ f)) if (f is not None and t in demo_feats) else None
+    ref = {}
+    for t, F in demo_feats.items():
+        S = F @ F.T
+        off = S[~np.eye(len(F), dtype=bool)]
+        ref[t] = _stats(off.tolist())
+    np.savez_compressed(cfg.out / "clip_features.npz", **{k: v for k, v in feats.items()})
+    return {"status": "computed", "weights": clip.info.as_dict(), "render": rc.__dict__, "reference": ref,
+            "demo_features": {t: F.tolist() for t, F in demo_feats.items()},
+            "rollout_features": {r["key"]: feats[r["key"]].tolist() for rs in by_cell.values() for r in rs
+                                 if r["key"] in feats}}
+
+
+def targets(cells: list[dict], cfg: PolicyEvalConfig) -> dict:
+    """The issue's targets: >= 80 % within tol at 300 g for every method; 2D / Mesh vs DP3 at 250 / 350 g."""
+    at300 = {}
+    for c in cells:
+        if c["mass_g"] == 300 and c["n"]:
+            at300[f"{c['method']}_{c['task']}"] = c["within_tol_fraction"]
+    cmp = {}
+    for c in cells:
+        if c["method"] == "dp3" or c["mass_g"] not in (250, 350) or not c["n"]:
+            continue
+        base = next((b for b in cells if b["method"] == "dp3" and b["task"] == c["task"]
+                     and b["mass_g"] == c["mass_g"] and b["n"]), None)
+        if base is None or c["bcd_mm"]["median"] is None or base["bcd_mm"]["median"] is None:
+            continue
+        cmp[f"{c['method']}_{c['task']}_{c['mass_g']}g"] = {
+            "bcd_median_mm": c["bcd_mm"]["median"], "dp3_bcd_median_mm": base["bcd_mm"]["median"],
+            "beats_dp3": bool(c["bcd_mm"]["median"] < base["bcd_mm"]["median"]),
+        }
+    return {
+        "within_tol_at_300g": at300,
+        "all_methods_80pct_at_300g": bool(at300) and all(v >= 0.8 for v in at300.values()),
+        "vs_dp3_at_250_350g": cmp,
+        "proposed_beat_dp3_everywhere": bool(cmp) and all(v["beats_dp3"] for v in cmp.values()),
+    }
