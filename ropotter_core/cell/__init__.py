@@ -1,1 +1,38 @@
-"""ropotter_core.cell"""
+"""The simulated pottery cell: wheel with markers, axisymmetric clay, RGB-D cameras, stepping."""
+
+from ropotter_core.cell.cameras import CameraConfig, DepthNoise, SimCameras, default_cameras
+from ropotter_core.cell.cell import Cell, CellConfig, CellTick
+from ropotter_core.cell.clay import ClayConfig, ClayModel, ClayState
+from ropotter_core.cell.scripts import BOWL_TASKS, bowl_trajectory, plan_bowl
+from ropotter_core.cell.wheel import (
+    BACKGROUND_COLOR,
+    CLAY_COLOR,
+    FINGER_COLOR,
+    MARKER_COLORS,
+    WHEEL_COLOR,
+    Wheel,
+    WheelConfig,
+)
+
+__all__ = [
+    "BACKGROUND_COLOR",
+    "BOWL_TASKS",
+    "CLAY_COLOR",
+    "FINGER_COLOR",
+    "MARKER_COLORS",
+    "WHEEL_COLOR",
+    "CameraConfig",
+    "Cell",
+    "CellConfig",
+    "CellTick",
+    "ClayConfig",
+    "ClayModel",
+    "ClayState",
+    "DepthNoise",
+    "SimCameras",
+    "Wheel",
+    "WheelConfig",
+    "bowl_trajectory",
+    "default_cameras",
+    "plan_bowl",
+]

@@ -67,12 +67,16 @@ class ClayConfig:
     mass_kg: float = 0.30
     density_kg_m3: float = 1900.0  # wet stoneware / earthenware clay, 1.8-2.0 g/cm^3
     shape: str = "cylinder"  # "cylinder" block (default) or "frustum" (top radius 0.7x the base)
-    lump_radius: float = 0.035  # base radius; 300 g -> a 41 mm tall cylinder
+    # base radius; None: from the mass at height = lump_aspect x radius (300 g -> r 34.8 mm, h 41.7 mm),
+    # so more clay is a bigger lump of the same proportions, as hand-wedged lumps are
+    lump_radius: float | None = None
+    lump_aspect: float = 1.2
     roughness: float = 0.0003  # hand-made lump: radial wobble per slice (m, std), drawn from the seed
     dz: float = 0.0005  # slice thickness
     max_height: float = 0.16  # tallest clay the model holds
     lift_max: float = 0.9  # phi_max: fraction of displaced clay that rises at a vanishing wall
     lift_thickness: float = 0.008  # t_ref: wall thickness at which phi = phi_max / 2
+    rim_width: float = float("inf")  # cap (m) on a rising rim's thickness; ~0.01 gives a thumb lip but early slumps
     slump_slenderness: float = 30.0  # lambda: wall height above a slice over its thickness before it buckles
     slump_min_thickness: float = 0.0015  # t_min
     substep: float = 0.0005  # finger motion per internal sub-step
@@ -85,6 +89,11 @@ class ClayConfig:
             raise ValueError(f"clay density_kg_m3 must be > 0, got {self.density_kg_m3}")
         if self.shape not in SHAPES:
             raise ValueError(f"clay shape must be one of {SHAPES}, got {self.shape!r}")
+        if not (np.isfinite(self.lump_aspect) and self.lump_aspect > 0):
+            raise ValueError(f"clay lump_aspect must be positive, got {self.lump_aspect}")
+        if self.lump_radius is None:
+            r = (self.volume / (np.pi * self.lump_aspect * self._shape_factor)) ** (1 / 3)
+            object.__setattr__(self, "lump_radius", float(r))
         for name in ("lump_radius", "dz", "max_height", "lift_thickness", "substep"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
@@ -102,12 +111,14 @@ class ClayConfig:
         return self.mass_kg / self.density_kg_m3
 
     @property
+    def _shape_factor(self) -> float:
+        """Volume / (pi R^2 h) of the lump's shape (frustum: top radius 0.7 R)."""
+        return 1.0 if self.shape == "cylinder" else (1 + 0.7 + 0.49) / 3
+
+    @property
     def lump_height(self) -> float:
         R = self.lump_radius
-        if self.shape == "cylinder":
-            return self.volume / (np.pi * R * R)
-        r2 = 0.7 * R  # frustum: V = pi h (R^2 + R r + r^2) / 3
-        return 3 * self.volume / (np.pi * (R * R + R * r2 + r2 * r2))
+        return self.volume / (np.pi * R * R * self._shape_factor)
 
 
 @dataclass(frozen=True)
@@ -272,26 +283,27 @@ def simplify_polyline(chain: np.ndarray, tol: float) -> np.ndarray:
     keep = np.zeros(n, dtype=bool)
     keep[[0, n - 1]] = True
     idx = np.arange(n)
+    x, y = chain[:, 0], chain[:, 1]
     for _ in range(64):
         kept = np.flatnonzero(keep)
-        seg = np.searchsorted(kept, idx, side="right") - 1
-        seg = np.clip(seg, 0, len(kept) - 2)
-        a, b = chain[kept[seg]], chain[kept[seg + 1]]
-        ab = b - a
-        L = np.hypot(ab[:, 0], ab[:, 1])
-        ap = chain - a
-        cross = np.abs(ab[:, 0] * ap[:, 1] - ab[:, 1] * ap[:, 0])
-        d = np.where(L > 1e-15, cross / np.maximum(L, 1e-15), np.hypot(ap[:, 0], ap[:, 1]))
+        seg = np.minimum(np.searchsorted(kept, idx, side="right") - 1, len(kept) - 2)
+        ia, ib = kept[seg], kept[seg + 1]
+        abx, aby = x[ib] - x[ia], y[ib] - y[ia]
+        apx, apy = x - x[ia], y - y[ia]
+        L = np.hypot(abx, aby)
+        d = np.abs(abx * apy - aby * apx) / np.maximum(L, 1e-15)
         d[keep] = -1.0
-        # farthest point of each segment
-        order = np.lexsort((-d, seg))
-        first = np.ones(n, dtype=bool)
-        first[1:] = seg[order][1:] != seg[order][:-1]
-        cand = order[first]
-        cand = cand[d[cand] > tol]
-        if len(cand) == 0:
+        seg_max = np.maximum.reduceat(d, kept[:-1])  # per segment [kept[i], kept[i+1])
+        split = seg_max > tol
+        if not split.any():
             break
-        keep[cand] = True
+        # the farthest point of each segment that needs a split
+        best = np.full(len(kept) - 1, -1)
+        hit = d == seg_max[seg]
+        hit &= split[seg]
+        cand = np.flatnonzero(hit)
+        best[seg[cand][::-1]] = cand[::-1]  # first farthest point per segment
+        keep[best[best >= 0]] = True
     return chain[keep]
 
 
@@ -299,53 +311,54 @@ def revolve(chain: np.ndarray, n_around: int, area_correct: bool = False) -> tup
     """Revolve an (M, 2) (r, z) chain about z. Points on the axis become single pole vertices.
 
     A chain whose ends are both off the axis is closed back to its start (a ring without a floor).
+    ``area_correct`` pushes ring vertices out so the polygon's mean radius matches the circle's.
     """
     if n_around < 3:
         raise ValueError(f"n_around must be >= 3, got {n_around}")
-    m = len(chain)
-    if m < 2:
+    chain = np.asarray(chain, dtype=float)
+    if len(chain) < 2:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int32)
+    closed = chain[0, 0] > 0 and chain[-1, 0] > 0
     r, z = chain[:, 0], chain[:, 1]
-    if r[0] > 0 and r[-1] > 0:
-        chain = np.vstack([chain, chain[:1]])
-        r, z = chain[:, 0], chain[:, 1]
-        closed = True
-    else:
-        closed = False
     m = len(chain)
     pole = r <= 1e-12
     scale = 2.0 / (1.0 + np.cos(np.pi / n_around)) if area_correct else 1.0
-    th = np.arange(n_around) * (2 * np.pi / n_around)
-    ct, st = np.cos(th), np.sin(th)
-    # vertex index of (profile point i, angle j)
     n_per = np.where(pole, 1, n_around)
-    if closed:
-        n_per[-1] = 0  # last point duplicates the first
     start = np.concatenate([[0], np.cumsum(n_per)[:-1]])
+    th = np.arange(n_around) * (2 * np.pi / n_around)
+    ring = ~pole
+    rr = r[ring, None] * scale
+    V = np.zeros((int(n_per.sum()), 3))
+    ring_idx = (start[ring, None] + np.arange(n_around)[None, :]).ravel()
+    V[ring_idx, 0] = (rr * np.cos(th)[None, :]).ravel()
+    V[ring_idx, 1] = (rr * np.sin(th)[None, :]).ravel()
+    V[ring_idx, 2] = np.repeat(z[ring], n_around)
+    V[start[pole], 2] = z[pole]
+    i0 = np.arange(m - 1)
+    i1 = i0 + 1
     if closed:
-        start[-1] = start[0]
-    verts = []
-    for i in range(m - (1 if closed else 0)):
-        if pole[i]:
-            verts.append([[0.0, 0.0, z[i]]])
-        else:
-            rr = r[i] * scale
-            verts.append(np.column_stack([rr * ct, rr * st, np.full(n_around, z[i])]))
-    V = np.vstack(verts)
+        i0 = np.append(i0, m - 1)
+        i1 = np.append(i1, 0)
     j = np.arange(n_around)
     j1 = (j + 1) % n_around
     tris = []
-    for i in range(m - 1):
-        a0, b0 = start[i], start[i + 1]
-        if pole[i] and pole[i + 1]:
-            continue
-        if pole[i]:  # fan from a pole: normals point outward for an anticlockwise-in-(r,z) chain
-            tris.append(np.column_stack([np.full(n_around, a0), b0 + j1, b0 + j]))
-        elif pole[i + 1]:
-            tris.append(np.column_stack([a0 + j, a0 + j1, np.full(n_around, b0)]))
-        else:
-            tris.append(np.column_stack([a0 + j, a0 + j1, b0 + j1]))
-            tris.append(np.column_stack([a0 + j, b0 + j1, b0 + j]))
+    quad = ~pole[i0] & ~pole[i1]
+    a0 = start[i0[quad], None]
+    b0 = start[i1[quad], None]
+    if len(a0):
+        t1 = np.stack([a0 + j, a0 + j1, b0 + j1], -1)
+        t2 = np.stack([a0 + j, b0 + j1, b0 + j], -1)
+        tris += [t1.reshape(-1, 3), t2.reshape(-1, 3)]
+    fan_a = pole[i0] & ~pole[i1]  # from a pole to a ring
+    if fan_a.any():
+        a0 = start[i0[fan_a], None]
+        b0 = start[i1[fan_a], None]
+        tris.append(np.stack([np.broadcast_to(a0, (len(a0), n_around)), b0 + j1, b0 + j], -1).reshape(-1, 3))
+    fan_b = ~pole[i0] & pole[i1]
+    if fan_b.any():
+        a0 = start[i0[fan_b], None]
+        b0 = start[i1[fan_b], None]
+        tris.append(np.stack([a0 + j, a0 + j1, np.broadcast_to(b0, (len(b0), n_around))], -1).reshape(-1, 3))
     F = np.vstack(tris).astype(np.int32) if tris else np.zeros((0, 3), dtype=np.int32)
     return V, F
 
@@ -501,6 +514,8 @@ class ClayModel:
         fa[k0:k1] = np.where(touched, np.maximum(a - m, 0.0) ** 2, np.inf)
         fb[k0:k1] = np.where(touched, (b + m) ** 2, -np.inf)
         self._fa, self._fb, self._k0, self._k1 = fa, fb, k0, k1
+        dr = np.hypot(*b0[:2]) - np.hypot(*a0[:2])
+        self._push_dir = -1.0 if dr < -1e-4 else 1.0
         changed = False
         for _ in range(4):
             if not self._carve(k0, k1):
@@ -510,6 +525,10 @@ class ClayModel:
             self.version += 1
             self._settle_corners()
             self._check_slump()
+            if not self.collapsed:
+                for _ in range(2):
+                    if not self._carve(k0, k1):
+                        break
 
     def _settle_corners(self, margin: float = 0.001) -> None:
         """A ring pushed off the ring below it sheds clay from its base into the corner under it."""
@@ -525,6 +544,9 @@ class ClayModel:
                 return
             avail = np.maximum(hi[1:][bad] - np.maximum(lo[1:][bad], hi[:-1][bad] + need[bad]), 0.0)
             take = np.minimum(need[bad], 0.5 * avail)
+            # never grow into the finger: only rings wholly outside it, or growth that stops short of it
+            fa, fb = self._fa[bad], self._fb[bad]
+            take = np.where((lo[bad] >= fb) | (hi[bad] + take <= fa), take, 0.0)
             self.hi[bad] += take
             self.hi[bad + 1] -= take
 
@@ -558,9 +580,21 @@ class ClayModel:
         over = np.maximum(new_hi - S_wheel, 0.0) + np.maximum(-new_lo, 0.0)
         new_hi = np.minimum(new_hi, S_wheel)
         new_lo = np.maximum(new_lo, 0.0)
-        up = np.where(orphan, h - lo_c, up + over)
-        new_lo = np.where(orphan, 0.0, new_lo)
-        new_hi = np.where(orphan, 0.0, new_hi)
+        up = up + over
+        if orphan.any():
+            # a slice the finger swept completely is pushed along as a ring just past the finger
+            L = h - lo_c
+            out_ok = bb + L <= S_wheel
+            in_ok = (a >= L) & (self._push_dir < 0)
+            put_in = orphan & in_ok
+            put_out = orphan & out_ok & ~put_in
+            new_lo = np.where(put_out, bb, np.where(put_in, a - L, new_lo))
+            new_hi = np.where(put_out, bb + L, np.where(put_in, a, new_hi))
+            stuck = orphan & ~put_in & ~put_out
+            up = np.where(stuck, L, np.where(orphan, 0.0, up))
+            new_lo = np.where(stuck, 0.0, new_lo)
+            new_hi = np.where(stuck, 0.0, new_hi)
+            orphan = stuck
         gk = idx + k0
         self.lo[gk] = new_lo
         self.hi[gk] = new_hi
@@ -613,24 +647,24 @@ class ClayModel:
 
     def _lay_on_top(self, T: int, V: float) -> None:
         lo, hi, fa, fb = self.lo, self.hi, self._fa, self._fb
-        S_wheel = self.wheel_radius**2
         j = T
+        # the wall under the rim (its widest ring among the last 5 mm) sets the width the rim rises with
+        k0 = max(T - 10, 0)
+        w = hi[k0 : T + 1] - lo[k0 : T + 1]
+        kb = k0 + int(np.argmax(w))
+        template = self._rim_range(lo[kb], hi[kb], T)
+        j = kb + 1 if kb < T else T
         while V > 0:
-            # the ring below sets the width the wall continues with
-            if j >= 1 and hi[j - 1] > lo[j - 1]:
-                r0, r1 = lo[j - 1], hi[j - 1]
-            else:
-                r0, r1 = lo[j], hi[j]
-            if j == T:
+            r0, r1 = template
+            if j <= T:  # fill out thinner rim rings first, bottom up
                 need = (r1 - r0) - (hi[j] - lo[j])
                 if need > 0:  # widen the top slice toward the ring below, away from the finger
                     add = min(need, V)
-                    self._spread(j, add)
-                    V -= add
+                    V -= add - self._spread(j, add)
                 j += 1
                 continue
             if j >= self.n_slices:
-                hi[j - 1] = min(hi[j - 1] + V, max(S_wheel, hi[j - 1] + V))
+                hi[j - 1] += V  # the model's ceiling: keep the volume
                 return
             # free part of [r0, r1] in slice j
             # free part of [r0, r1] in slice j; a partial ring climbs along the finger's face
@@ -643,9 +677,13 @@ class ClayModel:
                     (g0, g1), side = inner, -1
             free = g1 - g0
             if free <= 1e-12 or hi[j] > lo[j]:
-                # the finger covers the top (or the slice is taken): spread sideways at the top slice
-                self._spread(j - 1, V)
-                return
+                # the finger covers the top (or the slice is taken): spread sideways at the top slice;
+                # what cannot go there climbs on (over the finger, in the rare case it blocks everything)
+                V = self._spread(j - 1, V)
+                if V <= 0:
+                    return
+                j += 1
+                continue
             put = min(V, free)
             if side > 0:
                 lo[j], hi[j] = g0, g0 + put
@@ -657,20 +695,46 @@ class ClayModel:
             V -= put
             j += 1
 
-    def _spread(self, k: int, V: float) -> None:
-        """Extend slice k's faces away from the finger by V (s-length)."""
+    def _rim_range(self, r0: float, r1: float, j: int) -> tuple[float, float]:
+        """The s-range a rising rim continues with: the ring below, at most ``rim_width`` thick, on the
+        side where the finger pushes (clay climbs along the finger's face)."""
+        R0, R1 = np.sqrt(r0), np.sqrt(r1)
+        w = self.config.rim_width
+        if R1 - R0 <= w:
+            return r0, r1
+        fa, fb = self._fa, self._fb
+        c = None
+        for k in (j, j - 1, j - 2):
+            if 0 <= k < self.n_slices and np.isfinite(fa[k]) and fb[k] > fa[k]:
+                c = 0.5 * (np.sqrt(fa[k]) + np.sqrt(fb[k]))
+                break
+        if c is None:
+            m = 0.5 * (R0 + R1)
+            return (m - w / 2) ** 2, (m + w / 2) ** 2
+        if c <= 0.5 * (R0 + R1):
+            return r0, (R0 + w) ** 2
+        return (R1 - w) ** 2, r1
+
+    def _spread(self, k: int, V: float) -> float:
+        """Extend slice k's faces away from the finger by V (s-length). Returns what did not fit."""
         lo, hi, fa, fb = self.lo, self.hi, self._fa, self._fb
+        S_wheel = self.wheel_radius**2
         finger_in = np.isfinite(fa[k]) and fb[k] > fa[k]
-        if finger_in and fb[k] <= lo[k]:  # finger inside: grow outward
-            hi[k] += V
-        elif finger_in and fa[k] >= hi[k]:  # finger outside: grow inward, then outward if at the axis
+        if finger_in and fa[k] >= hi[k]:  # finger outside the ring: grow inward, then up to the finger
             take = min(V, lo[k])
             lo[k] -= take
-            hi[k] += V - take
-        else:
-            take = min(V / 2, lo[k])
-            lo[k] -= take
-            hi[k] += V - take
+            grow = min(V - take, max(fa[k] - hi[k], 0.0))
+            hi[k] += grow
+            return V - take - grow
+        if finger_in and fb[k] > lo[k]:  # finger inside and overlapping: only outward is safe
+            grow = min(V, max(S_wheel - max(hi[k], fb[k]), 0.0))
+            hi[k] = max(hi[k], fb[k]) + grow if grow > 0 else hi[k]
+            return V - grow
+        take = 0.0 if finger_in else min(V / 2, lo[k])
+        lo[k] -= take
+        grow = min(V - take, max(S_wheel - hi[k], 0.0))
+        hi[k] += grow
+        return V - take - grow
 
     def _check_slump(self) -> None:
         c = self.config

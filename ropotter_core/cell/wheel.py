@@ -18,7 +18,8 @@ WHEEL_COLOR: tuple[int, int, int] = (150, 150, 155)  # grey aluminium wheel head
 CLAY_COLOR: tuple[int, int, int] = (176, 112, 78)  # wet terracotta
 FINGER_COLOR: tuple[int, int, int] = (215, 215, 225)  # steel finger
 BACKGROUND_COLOR: tuple[int, int, int] = (55, 55, 60)  # splash pan / table below the wheel head
-BACKGROUND_DEPTH_Z: float = -0.03  # height of the splash pan plane in W, m
+BACKGROUND_DEPTH_Z: float = -0.03  # height of the splash pan in W, m
+BACKGROUND_RADIUS: float = 0.30  # the splash pan's radius; beyond it the cameras get no return
 WHEEL_THICKNESS: float = 0.02  # visible rim band of the wheel head below its surface, m
 
 
@@ -71,11 +72,14 @@ class Wheel:
 
         A marker is a square of side ``marker_size`` painted flat on the wheel, aligned radially.
         """
+        return self.marker_at_angle(xy, self.angle(t))
+
+    def marker_at_angle(self, xy: np.ndarray, a: float) -> np.ndarray:
+        """``marker_at`` for a given wheel angle (rad)."""
         xy = np.asarray(xy, dtype=float).reshape(-1, 2)
         out = np.full(len(xy), -1, dtype=np.int64)
         if len(xy) == 0:
             return out
-        a = self.angle(t)
         half = self.config.marker_size / 2
         for i, a0 in enumerate(self.config.marker_angles.values()):
             c, s = np.cos(a + a0), np.sin(a + a0)

@@ -1,0 +1,141 @@
+"""`ropotter bench cell`: clay steps, camera frames and the whole cell against real time.
+
+There is no external reference for the clay model. For the cameras the reference is Open3D casting
+the same rays (every pixel of both cameras) into one prebuilt scene holding the same clay mesh plus
+the wheel and finger as meshes: the raw cost a straightforward ray-cast renderer pays per frame
+before any noise or colour. Our renderer casts only what can change and reuses the rest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+TARGETS = {"clay_steps_per_s": 2000.0, "volume_rel_error": 0.001, "realtime_factor": 10.0}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="wide", choices=["wide", "tall"])
+    p.add_argument("--mass", type=float, default=0.30, help="clay mass, kg")
+    p.add_argument("--seconds", type=float, default=60.0, help="length of the scripted bowl trajectory, s")
+    p.add_argument("--frames", type=int, default=40, help="camera renders to time")
+    p.add_argument("--dt", type=float, default=0.04, help="control tick, s")
+
+
+def _reference_scene(state, cams, finger, finger_pose):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    V, F = state.mesh(n_around=cams.clay_segments, tolerance=cams.clay_tolerance)
+    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+    wheel = o3d.geometry.TriangleMesh.create_cylinder(radius=cams.wheel.config.radius, height=0.02, resolution=64)
+    wheel.translate((0, 0, -0.01))
+    fing = o3d.geometry.TriangleMesh.create_cylinder(radius=finger.radius, height=finger.length, resolution=24)
+    fing.translate((0, 0, finger.length / 2))
+    fing.transform(finger_pose.matrix())
+    for m in (wheel, fing):
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    rays = np.concatenate([r.rays32 for r in cams._rays])
+    return scene, o3d.core.Tensor(rays)
+
+
+def run(args: argparse.Namespace) -> dict:
+    from tqdm import tqdm
+
+    from ropotter_core.cell import Cell, CellConfig, ClayConfig, ClayModel, bowl_trajectory
+
+    if not (args.mass > 0 and args.seconds >= 20 and args.frames >= 1 and args.dt > 0):
+        raise ValueError("need --mass > 0, --seconds >= 20, --frames >= 1, --dt > 0")
+    clay_cfg = ClayConfig(mass_kg=args.mass)
+    cfg = CellConfig(clay=clay_cfg)
+    finger = cfg.finger
+    traj = bowl_trajectory(args.task, clay_cfg, finger, duration=args.seconds)
+    n_ticks = int(round(args.seconds / args.dt))
+
+    # 1) clay alone over the scripted bowl
+    clay = ClayModel(clay_cfg, cfg.wheel.radius, seed=cfg.seed)
+    prev = traj(0.0)
+    poses = [traj(i * args.dt) for i in range(n_ticks + 1)]
+    wall = 0.0
+    for i in tqdm(range(1, n_ticks + 1), desc="clay", leave=False):
+        p = poses[i]
+        t0 = time.perf_counter()
+        clay.step(finger, prev, p)
+        wall += time.perf_counter() - t0
+        prev = p
+    st = clay.state()
+    clay_steps_per_s = n_ticks / wall
+    vol_err = abs(st.volume - clay.initial_volume) / clay.initial_volume
+
+    # 2) camera frames of the half-made bowl, finger in the scene
+    cell = Cell(cfg)
+    half = n_ticks // 2
+    for i in range(1, half + 1):
+        cell.clay.step(finger, poses[i - 1], poses[i])
+    cell._finger_pose = poses[half]
+    state = cell.clay_state()
+    cams = cell.cameras
+    cams.render(state, 0.0, poses[half], 0.0)
+    t_changed, t_cached = [], []
+    for k in tqdm(range(args.frames), desc="cameras", leave=False):
+        cams._scene_key = None  # as if the clay had just changed: rebuild its scene
+        t0 = time.perf_counter()
+        cams.render(state, 0.1 * k, poses[half], 0.0)
+        t_changed.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        cams.render(state, 0.1 * k + 0.05, poses[half], 0.0)
+        t_cached.append(time.perf_counter() - t0)
+    scene, rays = _reference_scene(state, cams, finger, poses[half])
+    scene.cast_rays(rays)
+    t_ref = []
+    for _ in range(max(5, args.frames // 4)):
+        t0 = time.perf_counter()
+        scene.cast_rays(rays)["t_hit"].numpy()
+        t_ref.append(time.perf_counter() - t0)
+    cam_ms = 1e3 * float(np.median(t_changed))
+    cam_cached_ms = 1e3 * float(np.median(t_cached))
+    ref_ms = 1e3 * float(np.median(t_ref))
+
+    # 3) the whole cell: clay + both cameras at 25 Hz, against the clock
+    cell = Cell(cfg)
+    n_frames = 0
+    t0 = time.perf_counter()
+    for i in tqdm(range(1, n_ticks + 1), desc="cell", leave=False):
+        n_frames += len(cell.step(args.dt, poses[i]).frames)
+    wall_cell = time.perf_counter() - t0
+    rtf = (n_ticks * args.dt) / wall_cell
+    final = cell.clay_state()
+
+    result = {
+        "task": args.task,
+        "mass_kg": args.mass,
+        "clay_steps_per_s": clay_steps_per_s,
+        "clay_step_ms": 1e3 * wall / n_ticks,
+        "camera_frame_ms": cam_ms,
+        "camera_frame_cached_ms": cam_cached_ms,
+        "o3d_full_cast_ms": ref_ms,
+        "camera_vs_o3d_ratio": cam_ms / ref_ms,
+        "camera_cached_vs_o3d_ratio": cam_cached_ms / ref_ms,
+        "volume_rel_error": vol_err,
+        "realtime_factor": rtf,
+        "cell_tick_ms": 1e3 * wall_cell / n_ticks,
+        "frames_rendered": n_frames,
+        "clay_scene_builds": cell.cameras.scene_builds,
+        "final_outer_diameter_mm": 1e3 * final.outer_diameter,
+        "final_height_mm": 1e3 * final.height,
+        "final_wall_thickness_mm": 1e3 * final.wall_thickness,
+        "collapsed": final.collapsed,
+        "targets": {
+            "clay_steps_per_s": f">= {TARGETS['clay_steps_per_s']:g}",
+            "volume_rel_error": f"<= {TARGETS['volume_rel_error']:g}",
+            "realtime_factor": f">= {TARGETS['realtime_factor']:g}",
+        },
+        "pass": {
+            "clay_steps_per_s": clay_steps_per_s >= TARGETS["clay_steps_per_s"],
+            "volume_rel_error": vol_err <= TARGETS["volume_rel_error"],
+            "realtime_factor": rtf >= TARGETS["realtime_factor"],
+        },
+    }
+    return result
