@@ -8,7 +8,7 @@ import pytest
 from ropotter_core.estimator.arap import triangle_areas
 from ropotter_core.estimator.contact import finger_trace, push_out
 from ropotter_core.estimator.estimator import MeshEstimator, MeshEstimatorConfig
-from ropotter_core.estimator.fit import move_vertices_to_fit
+from ropotter_core.estimator.fit import move_vertices_to_fit, observed_normals
 from ropotter_core.types import FingerGeometry, Pose
 from tests.test_arap import block_section
 
@@ -54,12 +54,41 @@ def test_push_leaves_every_vertex_outside_without_crossing_the_axis():
     assert not pushed2[fixed].any() and np.array_equal(out2[fixed], v[fixed])
 
 
-def test_fit_moves_each_observed_point_at_most_one_vertex():
-    V = np.array([[0.0, 0.0], [0.001, 0.0], [0.01, 0.0], [0.05, 0.0]])
-    obs = np.array([[0.0005, 0.0005], [0.0102, 0.0]])
-    idx, tgt = move_vertices_to_fit(V, np.arange(4), obs, max_dist=0.002)
-    assert sorted(idx.tolist()) == [0, 2]  # vertex 1 lost point 0 to the nearer vertex 0; 3 is too far
-    assert np.allclose(tgt[np.argsort(idx)], obs)
+def test_fit_slides_near_vertices_and_pulls_vertices_towards_new_surface():
+    V = np.array([[0.0, 0.011], [0.003, 0.0095], [0.006, 0.0105], [0.012, 0.003], [0.05, 0.0]])
+    line = np.column_stack([np.linspace(-0.002, 0.008, 11), np.full(11, 0.01)])
+    new = np.array([[0.016, 0.006]])  # 5 mm from vertex 3: surface the mesh has not reached
+    fit = move_vertices_to_fit(V, np.arange(5), np.vstack([line, new]), max_dist=0.002, cover_dist=0.004)
+    assert fit.point_idx.tolist() == [3] and np.allclose(fit.point_pos, new)
+    assert sorted(fit.slide_idx.tolist()) == [0, 1, 2]  # vertex 4 is out of reach of everything
+    assert np.allclose(np.abs(fit.slide_normal[:, 1]), 1.0, atol=1e-6)
+    assert np.allclose(fit.slide_offset * np.sign(fit.slide_normal[:, 1]), 0.01)
+    assert np.allclose(np.abs(observed_normals(line)), [0.0, 1.0], atol=1e-9)
+
+
+def test_sliding_constraints_hold_vertices_on_their_lines():
+    from ropotter_core.estimator.arap import SmoothedArap2D
+    from ropotter_core.estimator.mesh_init import build_initial_mesh
+
+    m0 = build_initial_mesh(block_section(np.random.default_rng(0)))
+    V = m0.vertices
+    arap = SmoothedArap2D(V, m0.faces, lam=0.1)
+    top = m0.boundary[V[m0.boundary, 1] > V[:, 1].max() - 1e-3]
+    # the top may slide sideways but must come down 3 mm; one corner is pinned
+    n = np.tile([0.0, 1.0], (len(top), 1))
+    d = V[top, 1] - 0.003
+    sol = arap.solve_sliding(m0.bottom, V[m0.bottom], top, n, d, weight=1e4, max_iter=40, tol=0.0)
+    assert np.abs(sol.vertices[top, 1] - d).max() < 1e-4
+    assert np.all(np.diff(sol.energies) <= 1e-12 * sol.energies[0])
+    plain = arap.solve(m0.bottom, V[m0.bottom], max_iter=5)
+    none = arap.solve_sliding(m0.bottom, V[m0.bottom], np.zeros(0, int), np.zeros((0, 2)), np.zeros(0), max_iter=5)
+    assert np.allclose(plain.vertices, none.vertices)
+    with pytest.raises(ValueError, match="both fixed and sliding"):
+        arap.solve_sliding(m0.bottom, V[m0.bottom], m0.bottom[:1], n[:1], d[:1])
+
+
+def section_points():
+    return np.column_stack([np.linspace(0, 0.01, 5), np.zeros(5)])
 
 
 def press_session(config: MeshEstimatorConfig, steps: int = 40, step_mm: float = 0.2, x: float = 0.004):
@@ -119,6 +148,8 @@ def test_bad_input_raises_at_init_and_is_flagged_during_a_session():
         MeshEstimator(bad)
     with pytest.raises(ValueError, match="fit_max_dist"):
         MeshEstimatorConfig(fit_max_dist=0.0)
+    with pytest.raises(ValueError, match="reach"):
+        move_vertices_to_fit(section_points(), np.arange(3), section_points(), reach=-1.0)
 
     section = block_section(rng)
     est = MeshEstimator(section)

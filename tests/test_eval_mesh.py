@@ -33,10 +33,12 @@ def test_bad_config_is_a_clear_error():
         MeshEvalConfig(duration=5.0)
     with pytest.raises(ValueError, match="task"):
         MeshEvalConfig(tasks=())
+    with pytest.raises(ValueError, match="source"):
+        MeshEvalConfig(source="camera")
 
 
 def test_eval_mesh_quick_prints_table_one(capsys):
-    assert main(["eval", "mesh", "--quick", "--json"]) == 0
+    assert main(["eval", "mesh", "--quick", "--source", "ground-truth", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     for row in ROWS:
         assert set(out[row]) == {"cs_mm", "fp_mm", "gt_mm"}
@@ -50,3 +52,15 @@ def test_eval_mesh_quick_prints_table_one(capsys):
 
 def test_eval_needs_a_suite():
     assert main(["eval"]) == 2
+
+
+@pytest.mark.slow
+def test_eval_mesh_in_the_simulated_cell(capsys):
+    """The real path: ray-cast cameras, perception's merged revolutions, RoPotter-2D slabs."""
+    assert main(["eval", "mesh", "--quick", "--json", "--sessions"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["source"].startswith("simulated cell")
+    for row in ROWS:
+        assert all(np.isfinite(v) and v >= 0 for v in out[row].values())
+    session = out["sessions"][0]
+    assert session["observations"] > 20 and session["failed_steps"] == 0

@@ -331,6 +331,126 @@ class SmoothedArap2D:
             self._cache.popitem(last=False)
         return entry
 
+    def _check_fixed(self, fixed_idx: np.ndarray, fixed_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        idx = np.asarray(fixed_idx)
+        if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
+            raise ValueError("fixed_idx must be a non-empty 1-D array of vertex indices")
+        pos = _as_points2d("fixed_pos", fixed_pos)
+        if pos.shape[0] != idx.size:
+            raise ValueError(f"fixed_pos has {pos.shape[0]} rows for {idx.size} fixed_idx")
+        if idx.min() < 0 or idx.max() >= self.n:
+            raise ValueError(f"fixed_idx must lie in 0..{self.n - 1}")
+        order = np.argsort(idx, kind="stable")
+        idx, pos = idx[order].astype(np.int64), pos[order]
+        if np.any(np.diff(idx) == 0):
+            raise ValueError("fixed_idx contains duplicate vertices")
+        return idx, pos
+
+    def solve_sliding(
+        self,
+        fixed_idx: np.ndarray,
+        fixed_pos: np.ndarray,
+        slide_idx: np.ndarray,
+        slide_normal: np.ndarray,
+        slide_offset: np.ndarray,
+        weight: float | np.ndarray = 100.0,
+        init: np.ndarray | None = None,
+        init_angles: np.ndarray | None = None,
+        max_iter: int = 30,
+        tol: float = 1e-5,
+        sweeps: int = 1,
+    ) -> ArapSolution:
+        """``solve`` plus sliding constraints: vertex k of ``slide_idx`` is held on the line
+        n_k . x = d_k by the penalty ``weight_k * (n_k . x_k - d_k)^2`` (``weight`` a scalar or one per
+        constraint) and may slide along it.
+
+        This is how the fit lets the mesh's surface follow an observed surface without pinning each
+        vertex to one observed point, so ARAP can spread a growing wall's stretch along it. The
+        penalty mixes the x and z of a vertex, so the global step is a real 2n system (free vertices in
+        RCM order, x and z interleaved: banded again), factored once per call. ``energies`` are Eq. 2
+        plus the penalty, the objective this solve decreases.
+        """
+        idx, pos = self._check_fixed(fixed_idx, fixed_pos)
+        sidx = np.asarray(slide_idx, dtype=np.int64).ravel()
+        nrm = _as_points2d("slide_normal", slide_normal)
+        off = np.asarray(slide_offset, dtype=float).ravel()
+        if not (len(sidx) == len(nrm) == len(off)):
+            raise ValueError("slide_idx, slide_normal and slide_offset must have the same length")
+        weight = np.broadcast_to(np.asarray(weight, dtype=float), off.shape)
+        if not np.all(np.isfinite(off)) or not (np.all(np.isfinite(weight)) and np.all(weight > 0)):
+            raise ValueError("slide_offset must be finite and weight positive")
+        if len(sidx) and (sidx.min() < 0 or sidx.max() >= self.n):
+            raise ValueError(f"slide_idx must lie in 0..{self.n - 1}")
+        if np.isin(sidx, idx).any():
+            raise ValueError("a vertex cannot be both fixed and sliding")
+        if max_iter < 1 or sweeps < 1:
+            raise ValueError("max_iter and sweeps must be >= 1")
+        nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+
+        z = self._z0.copy() if init is None else self._complex(init).copy()
+        zc = pos[:, 0] + 1j * pos[:, 1]
+        z[idx] = zc
+        is_fixed = np.zeros(self.n, dtype=bool)
+        is_fixed[idx] = True
+        free = self._rcm[~is_fixed[self._rcm]]
+        nf = free.size
+        where = np.full(self.n, -1, dtype=np.int64)
+        where[free] = np.arange(nf)
+        r, c, d = self._L_lower
+        keep = ~(is_fixed[r] | is_fixed[c])
+        pi, pj = where[r[keep]], where[c[keep]]
+        swap = pi < pj
+        pi, pj = np.where(swap, pj, pi), np.where(swap, pi, pj)
+        ab = np.zeros((2 * int((pi - pj).max()) + 2, 2 * nf))
+        ab[2 * (pi - pj), 2 * pj] = d[keep]
+        ab[2 * (pi - pj), 2 * pj + 1] = d[keep]
+        sp_ = where[sidx]
+        np.add.at(ab[0], 2 * sp_, weight * nrm[:, 0] ** 2)
+        np.add.at(ab[0], 2 * sp_ + 1, weight * nrm[:, 1] ** 2)
+        np.add.at(ab[1], 2 * sp_, weight * nrm[:, 0] * nrm[:, 1])
+        try:
+            chol = cholesky_banded(ab, lower=True)
+        except np.linalg.LinAlgError as e:
+            raise ValueError(f"ARAP system is not positive definite for this constraint set: {e}") from e
+        pen = np.zeros(2 * nf)
+        np.add.at(pen, 2 * sp_, weight * nrm[:, 0] * off)  # a vertex may carry several lines
+        np.add.at(pen, 2 * sp_ + 1, weight * nrm[:, 1] * off)
+        zfix = np.zeros(self.n, dtype=np.complex128)
+        zfix[idx] = zc
+        Lzc = (self._L_fast @ zfix)[free]
+        M1f = self._M1[free]
+
+        def penalty(zz: np.ndarray) -> float:
+            g = nrm[:, 0] * zz[sidx].real + nrm[:, 1] * zz[sidx].imag - off
+            return float(weight @ (g * g))
+
+        u = None if init_angles is None else np.exp(1j * np.asarray(init_angles, dtype=float))
+        if u is not None and u.shape != (self.n,):
+            raise ValueError(f"init_angles must have shape ({self.n},)")
+        i, j, A_abs, we0c = self._i, self._j, self._A_abs, self._we0c
+        dz = z[i] - z[j]
+        cc = A_abs @ (dz * we0c)
+        u = self._local(cc, u, sweeps)
+        energies = [self._energy_fast(dz, cc, u) + penalty(z)]
+        converged = False
+        it = 0
+        rhs = np.empty(2 * nf)
+        while not converged and it < max_iter:
+            it += 1
+            b = u[free] * M1f + (self._M_fast @ u)[free] - Lzc
+            rhs[0::2] = b.real
+            rhs[1::2] = b.imag
+            X = cho_solve_banded((chol, True), rhs + pen, check_finite=False)
+            z[free] = X[0::2] + 1j * X[1::2]
+            dz = z[i] - z[j]
+            cc = A_abs @ (dz * we0c)
+            u = self._local(cc, u, sweeps)
+            e = self._energy_fast(dz, cc, u) + penalty(z)
+            prev = energies[-1]
+            energies.append(e)
+            converged = (tol > 0 and prev - e <= tol * prev) or e <= 1e-14 * energies[0]
+        return ArapSolution(np.column_stack([z.real, z.imag]), np.angle(u), np.asarray(energies), it, converged)
+
     def solve(
         self,
         fixed_idx: np.ndarray,
@@ -346,18 +466,7 @@ class SmoothedArap2D:
         ``init`` (n,2) warm-starts the positions (default: the rest shape), ``init_angles`` the
         rotations; ``sweeps`` is the number of colour sweeps of the coupled local step per iteration.
         """
-        idx = np.asarray(fixed_idx)
-        if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
-            raise ValueError("fixed_idx must be a non-empty 1-D array of vertex indices")
-        pos = _as_points2d("fixed_pos", fixed_pos)
-        if pos.shape[0] != idx.size:
-            raise ValueError(f"fixed_pos has {pos.shape[0]} rows for {idx.size} fixed_idx")
-        if idx.min() < 0 or idx.max() >= self.n:
-            raise ValueError(f"fixed_idx must lie in 0..{self.n - 1}")
-        order = np.argsort(idx, kind="stable")
-        idx, pos = idx[order].astype(np.int64), pos[order]
-        if np.any(np.diff(idx) == 0):
-            raise ValueError("fixed_idx contains duplicate vertices")
+        idx, pos = self._check_fixed(fixed_idx, fixed_pos)
         if max_iter < 1 or sweeps < 1:
             raise ValueError("max_iter and sweeps must be >= 1")
 

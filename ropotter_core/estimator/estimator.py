@@ -14,17 +14,20 @@ One ``step`` is lines 7-17 of Algorithm 1 on the current cross-section observati
 * line 10, MoveVerticesToFit (``fit``), lines 11-16 the contact push (``contact.push_out``), line 17
   ARAPUpdate against M0 (``arap``), warm-started from the previous mesh and rotations.
 
-Constraints. The wheel-attached bottom row is always fixed, and the vertices the fit moves this step
-are fixed where they were seen. Clay is plastic: where the finger pushed it is where it stays until
-pushed again or seen elsewhere, so a vertex once moved by contact stays an ARAP constraint at its latest
-position (``anchors``: the memory of carving the cameras may not see). ARAP places every other vertex
-(the interior, the surface seen earlier but not now) as rigidly as possible with respect to M0; fitted
-vertices are not kept as anchors, because a stale anchor next to the finger folds the mesh when the
-finger drags clay past it. After the solve, free
-vertices that ARAP moved into the finger are pushed out and the solve repeats (``contact_passes``).
+Constraints. The wheel-attached bottom row is always fixed. The fit (``fit``) gives two kinds: a seen
+boundary vertex slides on the observed surface's tangent line (a stiff penalty, ``fit_weight``), and
+a vertex pulled towards surface the mesh has not reached yet (a rising rim) is a point constraint.
+Clay is plastic: where the finger pushed it is where it stays until pushed again or seen, so a vertex
+once moved by contact stays a hard constraint at its latest position (``anchors``: the memory of
+carving the cameras may not see). Surface that is neither seen nor touched now is held softly where
+it was last seen or pushed (``memory_weight``, two crossing sliding lines), so ARAP can still move it
+with its neighbours. ARAP places everything else (the interior) as rigidly as possible with respect to
+M0. After the solve, free vertices that ARAP moved into the finger are pushed out and the solve
+repeats (``contact_passes``).
 
 Ablations: ``use_contact=False`` (Table I "Mesh w/o Contact") skips the push; ``use_arap=False``
-("Mesh w/o ARAP") moves only the fitted and pushed vertices and leaves the rest where they were.
+("Mesh w/o ARAP") moves only the fitted vertices (onto the observed surface) and the pushed ones and
+leaves the rest where they were.
 
 Failures during a session (a NaN observation, a singular system, a non-finite solve) never raise: the
 estimator keeps its last good mesh and returns it with ``ok=False`` and a flag saying why.
@@ -38,7 +41,7 @@ import numpy as np
 
 from ropotter_core.estimator.arap import SmoothedArap2D, triangle_areas
 from ropotter_core.estimator.contact import finger_trace, push_out
-from ropotter_core.estimator.fit import move_vertices_to_fit
+from ropotter_core.estimator.fit import FitConstraints, move_vertices_to_fit
 from ropotter_core.estimator.mesh_init import CrossSectionMesh, build_initial_mesh, validate_cross_section
 from ropotter_core.types import FingerGeometry, Pose
 
@@ -47,9 +50,13 @@ from ropotter_core.types import FingerGeometry, Pose
 class MeshEstimatorConfig:
     """Parameters of RoPotter-Mesh (SI units)."""
 
-    spacing: float = 0.0025  # mesh edge length of M0
+    spacing: float = 0.0025  # mesh edge length of M0 (about 550 vertices for a 300 g lump)
     lam: float = 0.1  # smoothing weight lambda of Eq. 2
-    fit_max_dist: float = 0.004  # farthest a vertex moves onto an observed point in one step
+    fit_max_dist: float = 0.004  # a boundary vertex this near the observation slides onto it
+    fit_cover_dist: float = 0.004  # an observed point farther than this from the mesh is new surface...
+    fit_reach: float = 0.015  # ...and pulls its nearest vertex if that is within this
+    fit_weight: float = 100.0  # sliding-constraint penalty (relative to the cotangent weights)
+    memory_weight: float = 10.0  # the same for unseen surface held where it was last seen
     contact_margin: float = 2e-4  # pushed vertices end this far outside the finger
     contact_passes: int = 2  # push + ARAP rounds per step
     max_iter: int = 10  # ARAP local-global iterations per solve
@@ -62,10 +69,12 @@ class MeshEstimatorConfig:
     trace_samples: int = 9
 
     def __post_init__(self) -> None:
-        for name in ("spacing", "fit_max_dist", "tol"):
+        for name in ("spacing", "fit_max_dist", "fit_cover_dist", "fit_reach", "fit_weight", "tol"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be positive, got {v}")
+        if not np.isfinite(self.memory_weight) or self.memory_weight < 0:
+            raise ValueError(f"memory_weight must be >= 0, got {self.memory_weight}")
         if not np.isfinite(self.lam) or self.lam < 0:
             raise ValueError(f"lam must be >= 0, got {self.lam}")
         if self.max_iter < 1 or self.contact_passes < 1:
@@ -120,6 +129,8 @@ class MeshEstimator:
         self._bottom[self.m0.bottom] = True
         self._anchored = self._bottom.copy()
         self._candidates = np.setdiff1d(self.m0.boundary, self.m0.bottom)
+        self._mem_pos = np.zeros((n, 2))
+        self._mem_valid = np.zeros(n, dtype=bool)
         self._last = MeshEstimate(self._vertices.copy(), self.m0.faces, float(t), boundary=self.m0.boundary)
         self.steps = 0
         self.failed_steps = 0
@@ -157,21 +168,25 @@ class MeshEstimator:
             trace = finger_trace(self.finger, finger_pose, c.trace_samples)
         x = self._vertices.copy()
         anchored = self._anchored.copy()
-        moved = np.zeros(len(x), dtype=bool)
 
         # lines 8-10: drop points inside the finger, fit the surface to the rest
-        n_fit = 0
+        fit = FitConstraints.empty()
         if observed is not None:
             obs = validate_cross_section(observed, 0, "observed")
             if trace is not None and len(obs):
                 obs = obs[~trace.contains(obs)]
             if len(obs) >= c.min_fit_points:
-                idx, tgt = move_vertices_to_fit(x, self._candidates, obs, c.fit_max_dist)
-                x[idx] = tgt
-                moved[idx] = True
-                n_fit = len(idx)
+                fit = move_vertices_to_fit(
+                    x, self._candidates, obs, c.fit_max_dist, c.fit_cover_dist, c.fit_reach
+                )
             else:
                 flags.append("few_observed_points")
+        x[fit.point_idx] = fit.point_pos
+        seen = np.zeros(len(x), dtype=bool)
+        seen[fit.slide_idx] = True
+        seen[fit.point_idx] = True
+        anchored &= ~seen  # what is seen now overrides the memory of a push
+        mem_pos, mem_ok = self._mem_pos.copy(), self._mem_valid.copy()
         # lines 11-16: contact
         movable = ~self._bottom
         pushed_any = np.zeros(len(x), dtype=bool)
@@ -179,33 +194,54 @@ class MeshEstimator:
             x, pushed = push_out(x, trace, c.contact_margin, movable)
             pushed_any |= pushed
         anchored |= pushed_any
-        constrained = anchored | moved
+        hard = anchored | pushed_any | self._bottom
+        hard[fit.point_idx] = True
 
         # line 17: ARAP against M0
         energy, iters = 0.0, 0
         angles = self._angles
-        if c.use_arap:
+        if not c.use_arap:  # the ablation: fitted vertices go onto the observed surface, nothing else moves
+            k = ~hard[fit.slide_idx]
+            si, sn, so = fit.slide_idx[k], fit.slide_normal[k], fit.slide_offset[k]
+            x[si] += (so - (sn * x[si]).sum(1))[:, None] * sn
+        else:
             for p in range(c.contact_passes):
-                idx = np.flatnonzero(constrained)
-                sol = self.arap.solve(idx, x[idx], init=x, init_angles=angles, max_iter=c.max_iter, tol=c.tol)
+                idx = np.flatnonzero(hard)
+                # sliding on what is seen now; unseen, untouched surface softly held where it was
+                # last seen or pushed (plastic clay stays put), as two crossing lines
+                ri = np.flatnonzero(mem_ok & ~seen & ~hard) if c.memory_weight > 0 else np.zeros(0, np.int64)
+                k = ~hard[fit.slide_idx]
+                si = np.concatenate([fit.slide_idx[k], ri, ri])
+                ex, ez = np.tile([1.0, 0.0], (len(ri), 1)), np.tile([0.0, 1.0], (len(ri), 1))
+                sn = np.vstack([fit.slide_normal[k], ex, ez])
+                sd = np.concatenate([fit.slide_offset[k], mem_pos[ri, 0], mem_pos[ri, 1]])
+                w = np.concatenate([np.full(int(k.sum()), c.fit_weight), np.full(2 * len(ri), c.memory_weight)])
+                sol = self.arap.solve_sliding(
+                    idx, x[idx], si, sn, sd, weight=w, init=x, init_angles=angles, max_iter=c.max_iter, tol=c.tol,
+                )
                 x, angles = sol.vertices, sol.angles
                 energy, iters = sol.energy, iters + sol.iterations
                 if not (c.use_contact and trace is not None) or p == c.contact_passes - 1:
                     break
-                x, pushed = push_out(x, trace, c.contact_margin, movable & ~constrained)
+                x, pushed = push_out(x, trace, c.contact_margin, movable & ~hard)
                 if not pushed.any():
                     break
                 pushed_any |= pushed
                 anchored |= pushed
-                constrained |= pushed
+                hard |= pushed
         if not np.all(np.isfinite(x)):
             raise ValueError("mesh update produced non-finite vertices")
         inverted = int((triangle_areas(x, self.m0.faces) <= 0).sum())
         if inverted:
             flags.append("inverted_triangles")
         self._vertices, self._angles, self._anchored = x, angles, anchored
+        # memory: the surface vertices constrained this step, where they ended
+        now = seen | pushed_any
+        mem_pos[now] = x[now]
+        mem_ok |= now
+        self._mem_pos, self._mem_valid = mem_pos, mem_ok
         self._last = MeshEstimate(
-            x.copy(), self.m0.faces, t, ok=True, flags=tuple(flags), n_fit=n_fit,
+            x.copy(), self.m0.faces, t, ok=True, flags=tuple(flags), n_fit=fit.n,
             n_contact=int(pushed_any.sum()), n_anchors=int(anchored.sum()), energy=energy,
             iterations=iters, inverted=inverted, boundary=self.m0.boundary,
         )

@@ -13,8 +13,11 @@ Metrics, as the paper defines them (UCD = mean unsquared nearest-neighbour dista
 and ``gt_mm`` (which the paper could not measure) = BCD(the prediction's boundary, resampled every
 0.5 mm -> the simulator's true cross-section, base included).
 
-Occlusion. Until the simulated cell's cameras land, observations come from the clay model's true
-cross-section (``source = "ground_truth_sections"``) through a line-of-sight test in the section plane:
+Sources. ``source = "cell"`` (the default) runs the simulated cell: its two ray-cast RGB-D cameras
+see the clay with real occlusion by the finger and by the bowl's own walls, perception merges a
+revolution, and the estimator gets the RoPotter-2D slab of each merged cloud. ``"ground_truth"`` is a
+fast stand-in for studies and tests: the clay model's true cross-section through a line-of-sight test
+in the section plane:
 a point is seen when the straight line to one of two cameras (above the wheel, and level with the
 clay at the side, which over one revolution sees both halves) crosses neither the clay's own section
 (the bowl's walls hide its inside) nor the finger's trace grown by ``finger_shadow`` (the finger hides
@@ -29,6 +32,7 @@ import numpy as np
 
 from ropotter_core.eval.chamfer import bcd_mm, ucd_mm
 
+SOURCES = ("cell", "ground_truth")
 ROWS = ("Reference CS [Observed]", "Mesh w/o Contact", "Mesh w/o ARAP", "Mesh [Proposed]")
 
 
@@ -46,12 +50,15 @@ class MeshEvalConfig:
     camera_top: tuple[float, float] = (0.0, 0.45)  # (x, z) in the section plane, m
     camera_side: tuple[float, float] = (0.40, 0.12)
     seed: int = 0
+    source: str = "cell"  # "cell": cameras + perception; "ground_truth": the clay's true section, line of sight
 
     def __post_init__(self) -> None:
         if not self.tasks or not self.masses_kg:
             raise ValueError("mesh eval needs at least one task and one mass")
         if self.duration < 20.0:
             raise ValueError(f"duration must be >= 20 s (the bowl script's minimum), got {self.duration}")
+        if self.source not in SOURCES:
+            raise ValueError(f"source must be one of {SOURCES}, got {self.source!r}")
         if self.obs_every < 1 or not (self.dt > 0):
             raise ValueError("obs_every must be >= 1 and dt > 0")
 
@@ -140,8 +147,11 @@ def resample_polyline(poly: np.ndarray, spacing: float) -> np.ndarray:
     return poly[i] + f[:, None] * seg[i]
 
 
-def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None) -> dict:
-    """One scripted bowl session; returns {row: {cs_mm, fp_mm, gt_mm}} plus session facts."""
+def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None, variants: dict | None = None) -> dict:
+    """One scripted bowl session; returns {row: {cs_mm, fp_mm, gt_mm}} plus session facts.
+
+    ``variants`` (row name -> MeshEstimatorConfig) replaces the three mesh rows (for tuning studies).
+    """
     from ropotter_core.cell.clay import ClayConfig, ClayModel
     from ropotter_core.cell.scripts import bowl_trajectory
     from ropotter_core.estimator.contact import finger_trace
@@ -165,7 +175,7 @@ def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None) -
         return pts[visible(pts, _outline(st), cams, blockers)]
 
     first = observe(None)
-    variants = {
+    variants = variants or {
         "Mesh w/o Contact": MeshEstimatorConfig(use_contact=False),
         "Mesh w/o ARAP": MeshEstimatorConfig(use_arap=False),
         "Mesh [Proposed]": MeshEstimatorConfig(),
@@ -209,7 +219,89 @@ def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None) -
         "mean_visible_fraction": float(np.mean(coverage)) if coverage else 1.0,
         "final_height_mm": 1e3 * st.height, "final_diameter_mm": 1e3 * st.outer_diameter,
     }
-    return {"rows": out, "session": facts}
+    meshes = {name: (est.estimate.vertices, est.estimate.faces) for name, est in ests.items()}
+    return {"rows": out, "session": facts, "meshes": meshes, "truth": truth, "final_cs": final_cs}
+
+
+def run_cell_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None, variants: dict | None = None) -> dict:
+    """One scripted bowl session in the simulated cell: ray-cast cameras, perception, RoPotter-2D slab.
+
+    Observations are what perception merges over each wheel revolution (finger removed, walls and
+    finger occluding for real); the first one (finger parked) builds M0; the final unoccluded cloud
+    and section are taken after parking the finger for a revolution.
+    """
+    from ropotter_core.cell.cell import Cell, CellConfig
+    from ropotter_core.cell.clay import ClayConfig
+    from ropotter_core.cell.scripts import bowl_trajectory
+    from ropotter_core.estimator.estimator import MeshEstimator, MeshEstimatorConfig
+    from ropotter_core.perception.cross_section import slab_points
+    from ropotter_core.perception.pipeline import Perception, PerceptionConfig
+
+    clay_cfg = ClayConfig(mass_kg=mass_kg)
+    cell = Cell(CellConfig(clay=clay_cfg, seed=cfg.seed))
+    finger = cell.config.finger
+    perc = Perception(PerceptionConfig(finger=finger))
+    traj = bowl_trajectory(task, clay_cfg, finger, duration=cfg.duration)
+
+    def revolution(pose) -> np.ndarray | None:
+        """Run the parked / still finger until perception emits a merged cloud."""
+        for _ in range(int(3.0 / cfg.dt)):
+            tick = cell.step(cfg.dt, pose)
+            for f in tick.frames:
+                o = perc.process(f, tick.finger_pose).observation
+                if o is not None:
+                    return o.points
+        raise RuntimeError("perception produced no observation in 3 s")
+
+    cell.park_finger()
+    first_cloud = revolution(None)
+    first = slab_points(first_cloud)[0]
+    variants = variants or {
+        "Mesh w/o Contact": MeshEstimatorConfig(use_contact=False),
+        "Mesh w/o ARAP": MeshEstimatorConfig(use_arap=False),
+        "Mesh [Proposed]": MeshEstimatorConfig(),
+    }
+    ests = {k: MeshEstimator(first, finger, c, t=cell.t) for k, c in variants.items()}
+    t_start = cell.t
+    n_ticks = int(round(cfg.duration / cfg.dt))
+    obs, failed, n_obs, sizes = first, 0, 1, []
+    for k in range(1, n_ticks + 1):
+        pose = traj(k * cfg.dt)
+        tick = cell.step(cfg.dt, pose)
+        for f in tick.frames:
+            o = perc.process(f, pose).observation
+            if o is not None:
+                obs = slab_points(o.points)[0]
+                n_obs += 1
+                sizes.append(len(obs))
+        for est in ests.values():
+            failed += not est.step(obs, pose, tick.t).ok
+        if progress is not None:
+            progress.update(1)
+    cell.park_finger()
+    revolution(None)  # the buffer may hold frames with the finger: start a clean revolution
+    full = revolution(None)
+    final_cs = slab_points(full)[0]
+    st = cell.clay_state()
+    truth = resample_polyline(_outline(st), 0.0005)
+    out = {ROWS[0]: {"cs_mm": ucd_mm(final_cs, final_cs), "fp_mm": ucd_mm(full, revolve(final_cs, cfg.revolve_n)),
+                     "gt_mm": bcd_mm(final_cs, truth)}}
+    for name, est in ests.items():
+        e = est.estimate
+        out[name] = {
+            "cs_mm": ucd_mm(final_cs, e.vertices),
+            "fp_mm": ucd_mm(full, revolve(e.vertices, cfg.revolve_n)),
+            "gt_mm": bcd_mm(resample_polyline(e.boundary_polyline, 0.0005), truth),
+            "inverted": int(e.inverted),
+        }
+    facts = {
+        "task": task, "mass_kg": mass_kg, "observations": n_obs, "failed_steps": failed,
+        "mean_section_points": float(np.mean(sizes)) if sizes else float(len(first)),
+        "final_height_mm": 1e3 * st.height, "final_diameter_mm": 1e3 * st.outer_diameter,
+        "session_s": cell.t - t_start,
+    }
+    meshes = {name: (est.estimate.vertices, est.estimate.faces) for name, est in ests.items()}
+    return {"rows": out, "session": facts, "meshes": meshes, "truth": truth, "final_cs": final_cs}
 
 
 def evaluate(cfg: MeshEvalConfig | None = None, show_progress: bool = True) -> dict:
@@ -220,15 +312,17 @@ def evaluate(cfg: MeshEvalConfig | None = None, show_progress: bool = True) -> d
     sessions = [(t, m) for t in cfg.tasks for m in cfg.masses_kg]
     n_ticks = int(round(cfg.duration / cfg.dt))
     results = []
+    run = run_cell_session if cfg.source == "cell" else run_session
     with tqdm(total=n_ticks * len(sessions), desc="eval mesh", unit="tick", disable=not show_progress) as bar:
         for task, mass in sessions:
-            results.append(run_session(task, mass, cfg, bar))
+            results.append(run(task, mass, cfg, bar))
     table = {}
     for row in ROWS:
         table[row] = {m: float(np.mean([r["rows"][row][m] for r in results])) for m in ("cs_mm", "fp_mm", "gt_mm")}
     prop = table["Mesh [Proposed]"]
     return {
-        "source": "ground_truth_sections",
+        "source": "simulated cell: ray-cast cameras + perception" if cfg.source == "cell" else
+                  "ground-truth sections through a line-of-sight model",
         "table": table,
         "sessions": [r["session"] | {"rows": r["rows"]} for r in results],
         "targets": {"cs_mm": 1.5, "fp_mm": 2.6},
