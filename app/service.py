@@ -13,6 +13,7 @@ inference) runs in a worker thread fed by a bounded queue so watchers and models
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import io
 import queue
 import secrets
@@ -204,6 +205,13 @@ class ControlArbiter:
             return {"operator": self.operator, "pending": self.pending}
 
 
+def _parent_exists(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module.rsplit(".", 1)[0]) is not None
+    except ModuleNotFoundError:
+        return False
+
+
 def _probe(module: str, names: tuple[str, ...]) -> tuple[dict[str, Any], str]:
     """Import `names` from `module`; return (found objects, '' or why it is unavailable)."""
     try:
@@ -270,8 +278,16 @@ class CellService:
         "policy": ("ropotter_core.policy.inference", ("DiffusionPolicy",)),
     }
 
+    # pieces imported on first use (torch + diffusers take seconds to import): probed by file only
+    _LAZY = ("policy",)
+
     def _probe_all(self) -> None:
         for name, (module, names) in self._PIECES.items():
+            if name in self._LAZY:
+                ok = importlib.util.find_spec(module) is not None if _parent_exists(module) else False
+                self._pieces[name] = {}
+                self.components[name] = Component(name, ok, module if ok else f"{module} is not in this build")
+                continue
             found, why = _probe(module, names)
             self._pieces[name] = found
             self.components[name] = Component(name, not why, why or module)
@@ -763,7 +779,7 @@ class CellService:
             self._scene = replace(self._scene, points=None, cross_section=None, mesh_vertices=None, mesh_faces=None)
         self._notify()
 
-    def _in_worker(self, fn: Callable[[], Any], timeout: float = 10.0) -> Any:
+    def _in_worker(self, fn: Callable[[], Any], timeout: float = 60.0) -> Any:
         """Run `fn` in the worker thread, after the ticks already queued (recorder calls stay in tick
         order), and return its result or raise its exception."""
         if threading.current_thread() is self._worker or self._worker is None or not self._worker.is_alive():
@@ -899,7 +915,16 @@ class CellService:
             raise NotAvailable("rollout unavailable: the control loop is not running")
         if self.estopped:
             raise ValueError("rollout refused: the e-stop is latched (reset it first)")
-        policy = self._pieces["policy"]["DiffusionPolicy"].from_checkpoint(path)
+        if not self._pieces["policy"]:
+            found, why = _probe(*self._PIECES["policy"])
+            if why:
+                self._mark("policy", False, why)
+                raise NotAvailable(f"rollout unavailable: {why}")
+            self._pieces["policy"] = found
+        try:
+            policy = self._pieces["policy"]["DiffusionPolicy"].from_checkpoint(path)
+        except (OSError, RuntimeError, KeyError) as e:  # torch.load on a file that is no checkpoint
+            raise ValueError(f"checkpoint {checkpoint!r} cannot be loaded: {type(e).__name__}: {e}") from e
         self._loop.set_input(None)  # the policy drives; teleop input is ignored until stop
         with self._lock:
             self._policy = policy

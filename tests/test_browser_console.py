@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_console_harness import CHROMIUM, chromium, running_console, wait_until
+from test_console_harness import CHROMIUM, chromium, running_console
+from test_console_harness import wait_until as _wait_until
 
 from app.service import CellService, ServiceConfig
 
@@ -46,24 +47,31 @@ def _image_stats(png: bytes) -> tuple[float, int]:
     return float(img.std()), colours
 
 
+def wait_until(pred, timeout: float = 120.0, what: str = "condition"):
+    """Readiness waits with room for 2 shared, busy cores (these are not timing assertions)."""
+    return _wait_until(pred, timeout, what=what)
+
+
 def _open(ctx, url):
     page = ctx.new_page()
+    page.set_default_timeout(120_000)  # the 2 shared cores may be busy: be patient, assert nothing on time
     page.goto(url)
-    wait_until(lambda: page.evaluate("window.ropotter && window.ropotter.last !== null"), 20, what="first telemetry")
+    wait_until(lambda: page.evaluate("window.ropotter && window.ropotter.last !== null"), 120, what="first telemetry")
     return page
 
 
-def test_page_loads_and_3d_canvas_renders(console, pw, tmp_path):
+def test_page_loads_3d_canvas_renders_viser_estop(console, pw, tmp_path):
     with chromium(pw, tmp_path / "profile") as ctx:
         page = _open(ctx, console["url"] + "/")
         assert page.locator("#conn").inner_text() == "connected"
         frame = page.frame_locator("#viser")
         canvas = frame.locator("canvas").first
-        canvas.wait_for(state="visible", timeout=30_000)
+        canvas.wait_for(state="visible", timeout=120_000)
         # the viser GUI built by the console is in the frame
-        frame.get_by_role("button", name="E-STOP", exact=True).wait_for(timeout=30_000)
+        frame.get_by_role("button", name="E-STOP", exact=True).wait_for(timeout=120_000)
         page.wait_for_timeout(1500)  # let WebGL draw a few frames
-        shot = canvas.screenshot()
+        box = page.locator("#viser").bounding_box()
+        shot = page.screenshot(clip=box, timeout=60_000)
         std, colours = _image_stats(shot)
         assert std > 5 and colours > 20, f"3D canvas looks blank (std {std:.1f}, {colours} colours)"
         DOCS.mkdir(exist_ok=True)
@@ -73,22 +81,25 @@ def test_page_loads_and_3d_canvas_renders(console, pw, tmp_path):
         text = page.locator("#unavailable").inner_text()
         for c in unavailable:
             assert f"{c.name} unavailable" in text
+        # the viser GUI's e-stop runs its Python callback in the same service (one 3D page for both checks:
+        # software WebGL on 2 shared cores is the slow part of these tests)
+        svc = console["service"]
+        frame.get_by_role("button", name="E-STOP", exact=True).click(timeout=120_000)
+        wait_until(lambda: svc.estopped, 120, what="e-stop latched by the viser button")
+        assert svc.state_dict()["estop_reason"] == "viser e-stop"
+        page.click("#estop-reset")
+        wait_until(lambda: not svc.estopped, what="e-stop reset")
 
 
-def test_estop_from_page_and_from_viser_latches(console, pw, tmp_path):
+def test_estop_from_page_latches(console, pw, tmp_path):
     svc = console["service"]
     with chromium(pw, tmp_path / "profile") as ctx:
-        page = _open(ctx, console["url"] + "/")
+        page = _open(ctx, console["url"] + "/?view=none")
         page.click("#estop")
         wait_until(lambda: svc.estopped, what="e-stop latched by the page button")
         wait_until(lambda: "LATCHED" in page.locator("#estop").inner_text(), what="page shows latch")
-        page.click("#estop-reset")
-        wait_until(lambda: not svc.estopped, what="e-stop reset")
-        # the viser GUI's e-stop runs its Python callback in the same service
-        frame = page.frame_locator("#viser")
-        frame.get_by_role("button", name="E-STOP", exact=True).click(timeout=30_000)
-        wait_until(lambda: svc.estopped, what="e-stop latched by the viser button")
-        assert svc.state_dict()["estop_reason"] == "viser e-stop"
+        page.wait_for_timeout(500)
+        assert svc.estopped, "the latch released by itself"
         page.click("#estop-reset")
         wait_until(lambda: not svc.estopped, what="e-stop reset")
 
@@ -96,7 +107,8 @@ def test_estop_from_page_and_from_viser_latches(console, pw, tmp_path):
 def test_two_browsers_see_updates_only_one_controls(console, pw, tmp_path):
     svc = console["service"]
     with chromium(pw, tmp_path / "a") as ca, chromium(pw, tmp_path / "b") as cb:
-        pa, pb = _open(ca, console["url"] + "/"), _open(cb, console["url"] + "/")
+        # the 3D view is tested above; two software-rendered WebGL views would only load the 2 cores
+        pa, pb = _open(ca, console["url"] + "/?view=none"), _open(cb, console["url"] + "/?view=none")
         pa.click("#ctl-request")
         wait_until(lambda: pa.evaluate("window.ropotter.role") == "operator", what="A controls")
         pb.click("#ctl-request")
@@ -120,3 +132,76 @@ def test_two_browsers_see_updates_only_one_controls(console, pw, tmp_path):
         wait_until(lambda: pa.evaluate("window.ropotter.role") == "watching", what="A watches")
         pb.click("#ctl-release")
         wait_until(lambda: svc.arbiter.status()["operator"] is None, what="released")
+
+
+def _finger_x(svc):
+    p = svc.snapshot().finger_position
+    return None if p is None else float(p[0])
+
+
+def test_keyboard_teleop_moves_finger_and_estop_halts(console, pw, tmp_path):
+    svc = console["service"]
+    if svc._loop is None:
+        pytest.skip(f"control loop unavailable: {svc.state_dict()['errors']}")
+    with chromium(pw, tmp_path / "profile") as ctx:
+        page = _open(ctx, console["url"] + "/?view=none")
+        page.click("#ctl-request")
+        wait_until(lambda: page.evaluate("window.ropotter.role") == "operator", what="control")
+        page.locator("h1").click()  # focus the page, not an input
+        x0 = _finger_x(svc)
+        page.keyboard.down("d")  # D: finger +x while held (the dead-man is the held key)
+        wait_until(lambda: _finger_x(svc) > x0 + 0.005, 120, what="finger moved +x")
+        assert page.evaluate("window.ropotter.teleopAcks") > 0
+        page.click("#estop")  # the key is still held: the latch must win
+        wait_until(lambda: svc.estopped, what="latched")
+        page.wait_for_timeout(300)
+        x_stop = _finger_x(svc)
+        page.wait_for_timeout(600)
+        assert abs(_finger_x(svc) - x_stop) < 1e-3, "arm moved under a latched e-stop"
+        page.keyboard.up("d")
+        page.click("#estop-reset")
+        wait_until(lambda: not svc.estopped, what="reset")
+        # released key = dead-man released: the arm holds
+        page.wait_for_timeout(300)
+        x_rel = _finger_x(svc)
+        page.wait_for_timeout(500)
+        assert abs(_finger_x(svc) - x_rel) < 1e-4
+        page.click("#ctl-release")
+        wait_until(lambda: svc.arbiter.status()["operator"] is None, what="released")
+
+
+def test_record_then_stop_puts_an_episode_on_disk(console, pw, tmp_path):
+    svc = console["service"]
+    if not svc.available("recorder") or svc._loop is None:
+        pytest.skip(f"recorder or loop unavailable: {svc.components['recorder'].detail}")
+    from ropotter_core.data import EpisodeStore
+
+    ckpts = console["root"] / "checkpoints"
+    ckpts.mkdir(exist_ok=True)
+    (ckpts / "gone.pt").write_bytes(b"")
+    with chromium(pw, tmp_path / "profile") as ctx:
+        page = _open(ctx, console["url"] + "/?view=none")
+        page.click("#ctl-request")
+        wait_until(lambda: page.evaluate("window.ropotter.role") == "operator", what="control")
+        page.fill("#rec-name", "browser_take")
+        page.click("#rec-start")
+        wait_until(lambda: svc.state_dict()["recording"]["ticks"] >= 10, 120, what="ticks recorded")
+        assert "recording browser_take.zarr" in page.locator("#session").inner_text()
+        page.click("#rec-stop")
+        wait_until(lambda: "episode 0 saved" in page.locator("#message").inner_text(), 120, what="saved message")
+        page.click("#label-success")
+        wait_until(lambda: "labelled success" in page.locator("#message").inner_text(), what="label")
+        store = EpisodeStore.open(svc.config.sessions_dir / "browser_take.zarr", "r")
+        assert store.n_episodes == 1 and store.episodes[0]["label"] == "success"
+        wait_until(lambda: "browser_take.zarr" in page.locator("#sessions").inner_text(), 120, what="session listed")
+        # a path as a session name is refused with the reason on the page
+        page.fill("#rec-name", "../escape")
+        page.click("#rec-start")
+        wait_until(lambda: "not a plain name" in page.locator("#message").inner_text(), what="refusal")
+        # an unknown checkpoint (listed, then removed) is a clear error on the page
+        wait_until(lambda: page.locator("#checkpoint option").count() > 0, 120, what="checkpoint list")
+        page.select_option("#checkpoint", "gone.pt")
+        (ckpts / "gone.pt").unlink()
+        page.click("#roll-start")
+        wait_until(lambda: "unknown checkpoint 'gone.pt'" in page.locator("#message").inner_text(), what="error")
+        page.click("#ctl-release")

@@ -49,7 +49,7 @@ def running_console(service, *, viser: bool = True, token: str | None = None, ho
     server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="on"))
     th = threading.Thread(target=server.run, daemon=True)
     th.start()
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 180  # cell, URDF and imports; slow when the cores are shared
     while not server.started:
         if time.monotonic() > deadline or not th.is_alive():
             raise RuntimeError("console server did not start")
