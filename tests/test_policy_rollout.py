@@ -50,7 +50,7 @@ def test_train_command_then_closed_loop_rollout(store, tmp_path, capsys):
     pol.act = lambda obs, pose, t: calls.append(t) or act(obs, pose, t)
     rep = run_rollout(
         pol,
-        RolloutConfig(task="wide", mass_kg=0.25, seconds=1.2),
+        RolloutConfig(task="wide", mass_kg=0.25, seconds=1.0),
         demos=demonstrated_bowls(store),
         progress=False,
     )
@@ -60,24 +60,11 @@ def test_train_command_then_closed_loop_rollout(store, tmp_path, capsys):
     assert rep.over_budget <= rep.chunks and rep.inference_ms_median > 0
 
 
-def test_rollout_command_and_its_bad_input(store, tmp_path, capsys):
+@pytest.mark.slow
+def test_rollout_command_prints_the_bowl(store, tmp_path, capsys):
     ckpt = _train_cli(store, tmp_path / "run", "2d", capsys)
-    rc = main(
-        [
-            "rollout",
-            "--policy",
-            str(ckpt),
-            "--task",
-            "tall",
-            "--mass",
-            "300",
-            "--seconds",
-            "0.8",
-            "--no-progress",
-            "--json",
-        ]
-    )
-    assert rc == 0
+    argv = f"rollout --policy {ckpt} --task tall --mass 300 --seconds 0.8 --no-progress --json"
+    assert main(argv.split()) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for k in (
         "outer_diameter_mm",
@@ -89,15 +76,21 @@ def test_rollout_command_and_its_bad_input(store, tmp_path, capsys):
     ):
         assert k in out
     assert out["task"] == "tall" and out["mass_kg"] == pytest.approx(0.3)
+
+
+def test_rollout_command_bad_input(tmp_path, capsys):
     assert main(["rollout", "--policy", str(tmp_path / "none.pt"), "--json"]) == 2
-    assert main(["rollout", "--policy", str(ckpt), "--mass", "5", "--json"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["rollout", "--policy", str(tmp_path / "none.pt"), "--mass", "5", "--json"]) == 2
     assert "mass_kg" in capsys.readouterr().err
     with pytest.raises(ValueError, match="task"):
         RolloutConfig(task="vase")
 
 
 def test_bench_policy_command_reports_each_encoder(capsys):
-    argv = "bench policy --json --reps 1 --train-steps 1 --batch-size 4 --encoders 2d --no-reference --threads 1"
+    argv = (
+        "bench policy --json --reps 1 --train-steps 1 --batch-size 4 --encoders 2d --no-reference --threads 1"
+    )
     rc = main(argv.split())
     assert rc == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -1,8 +1,8 @@
 """Closed-loop rollout of a trained policy in the simulated cell, headless, on the virtual clock.
 
-One tick: control loop (chunk target due now -> safety -> arm -> clay step -> camera frames) ->
-perception (a merged observation once per revolution) -> [RoPotter-Mesh: estimator step, vertices
-attached to the observation] -> policy. The chunk is handed to the loop only at the first tick after
+One tick is ``ropotter_core.session.Session``'s (the composition the demonstrations are recorded with):
+control loop (chunk target due now -> safety -> arm -> clay step -> camera frames) -> perception (a
+merged observation once per revolution) -> [RoPotter-Mesh step, vertices attached] -> policy. The chunk is handed to the loop only at the first tick after
 planning time + the measured inference time, as the console's worker thread would deliver it, so
 late inference shows up as dropped stale actions and is counted as over budget, not hidden by the
 virtual clock. The result scores the final bowl: outer diameter and height of the simulated clay,
@@ -18,10 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from ropotter_core.data import schema
+from ropotter_core.session import BOWL_GOALS as TASKS  # the paper's goal bowls: (outer diameter, height), m
 from ropotter_core.types import ActionChunk, Observation, Policy
-
-# the paper's goal bowls: (outer diameter, height), m
-TASKS: dict[str, tuple[float, float]] = {"wide": (0.100, 0.060), "tall": (0.070, 0.070)}
 
 
 @dataclass(frozen=True)
@@ -95,22 +93,6 @@ def demonstrated_bowls(path: str | Path) -> list[np.ndarray]:
     return [np.asarray(c, float) for c in root["data/point_cloud"].oindex[np.array(rows)]]
 
 
-def _mesh_vertices(estimator_holder: dict, obs: Observation, finger) -> np.ndarray | None:
-    """RoPotter-Mesh as the console runs it: M0 from the first good section, then one step per observation."""
-    from ropotter_core.estimator.estimator import MeshEstimator
-    from ropotter_core.perception import slab_points
-
-    slab = slab_points(obs.points)[0]
-    est = estimator_holder.get("est")
-    if est is None:
-        try:
-            estimator_holder["est"] = MeshEstimator(slab, finger=finger, t=obs.t)
-        except ValueError:
-            return None  # too few points yet (the first turn): try the next observation
-        return estimator_holder["est"].estimate.vertices
-    return est.step(slab, obs.finger_pose, obs.t).vertices
-
-
 def run_rollout(
     policy: Policy,
     cfg: RolloutConfig,
@@ -118,88 +100,68 @@ def run_rollout(
     needs_mesh: bool = False,
     progress: bool = True,
 ) -> RolloutReport:
-    """Roll ``policy`` out for ``cfg.seconds`` of cell time and score the bowl."""
+    """Roll ``policy`` out for ``cfg.seconds`` of cell time in the headless ``Session`` the demonstrations
+    were recorded with (same start pose, arm limits, cameras, perception and mesh record order)."""
     from tqdm import tqdm
 
-    from ropotter_core.cell import Cell, CellConfig
-    from ropotter_core.control import ControlLoop
     from ropotter_core.eval.chamfer import bcd_mm
-    from ropotter_core.perception import Perception, PerceptionConfig
-    from ropotter_core.robot import FR3Kinematics, KinematicSimBackend
+    from ropotter_core.session import Session, SessionConfig
 
-    cell_cfg = CellConfig(seed=cfg.seed)
-    cell = Cell(cell_cfg)
-    cell.reset(mass_kg=cfg.mass_kg)
-    kin = FR3Kinematics(finger=cell_cfg.finger)
-    backend = KinematicSimBackend(kin)
-    loop = ControlLoop(backend, cell=cell, rate_hz=schema.CONTROL_HZ, clock="virtual")
-    perception = Perception(PerceptionConfig(finger=kin.finger))
+    session = Session(SessionConfig(task=cfg.task, mass_kg=cfg.mass_kg, seed=cfg.seed, estimator=needs_mesh))
     if hasattr(policy, "reset"):
         policy.reset()
-    mesh_state: dict = {}
-    pending: tuple[float, ActionChunk] | None = None
-    last_obs: Observation | None = None
-    n_obs = chunks = over = 0
+    pending: list[tuple[float, ActionChunk]] = []
     inf_ms: list[float] = []
+    over = [0]
+    last_obs: list[Observation] = []
+
+    def plan(obs: Observation) -> None:  # re-plan on every new observation
+        if needs_mesh and obs.mesh_vertices is None:
+            return  # RoPotter-Mesh not initialised yet (first turn): hold, as the console does
+        rec = session.loop.last_record
+        chunk = policy.act(obs, rec.state.finger_pose, rec.t_actual)
+        inf_ms.append(chunk.inference_ms)
+        if chunk.inference_ms > cfg.budget_ms:
+            over[0] += 1
+        pending[:] = [(rec.t_actual + chunk.inference_ms / 1e3, chunk)]
+        last_obs[:] = [obs]
+
+    session.on_observation.append(plan)
     notes: dict[str, int] = {}
     n_ticks = max(1, round(cfg.seconds * schema.CONTROL_HZ))
-    for _ in tqdm(
-        range(n_ticks),
-        desc=f"rollout {cfg.task} {cfg.mass_kg * 1e3:.0f} g",
-        unit="tick",
-        disable=not progress,
-    ):
-        loop.clock.sleep_until(loop.next_due())
-        now = loop.now
-        if pending is not None and now >= pending[0]:
-            loop.submit_chunk(pending[1])
-            pending = None
-        rec = loop.tick()
-        for r in rec.reasons:
+    desc = f"rollout {cfg.task} {cfg.mass_kg * 1e3:.0f} g"
+    for _ in tqdm(range(n_ticks), desc=desc, unit="tick", disable=not progress):
+        session.loop.clock.sleep_until(session.loop.next_due())
+        if pending and session.loop.now >= pending[0][0]:
+            session.loop.submit_chunk(pending.pop()[1])  # delivered when inference would have finished
+        st = session.tick()
+        for r in st.record.reasons:
             key = r.split("(")[0].strip()
             notes[key] = notes.get(key, 0) + 1
-        if rec.cell is None:
-            continue
-        for frame in rec.cell.frames:
-            obs = perception.process(frame, rec.state.finger_pose).observation
-            if obs is None:
-                continue
-            n_obs += 1
-            if needs_mesh:
-                v = _mesh_vertices(mesh_state, obs, kin.finger)
-                if v is None:
-                    continue
-                obs = dataclasses.replace(obs, mesh_vertices=v)
-            last_obs = obs
-            chunk = policy.act(obs, rec.state.finger_pose, rec.t_actual)
-            chunks += 1
-            inf_ms.append(chunk.inference_ms)
-            if chunk.inference_ms > cfg.budget_ms:
-                over += 1
-            pending = (rec.t_actual + chunk.inference_ms / 1e3, chunk)
-    clay = cell.clay_state()
-    stats = loop.stats()
-    bcds = [bcd_mm(last_obs.points, d) for d in demos] if (demos and last_obs is not None) else []
+    od_gt, h_gt = session.ground_truth()
+    final = last_obs[0] if last_obs else session.last_observation
+    bcds = [bcd_mm(final.points, d) for d in demos] if (demos and final is not None) else []
+    stats = session.loop.stats()
     od, h = TASKS[cfg.task]
     return RolloutReport(
         task=cfg.task,
         mass_kg=cfg.mass_kg,
         seconds=cfg.seconds,
-        outer_diameter_mm=float(clay.outer_diameter) * 1e3,
-        height_mm=float(clay.height) * 1e3,
-        wall_thickness_mm=float(clay.wall_thickness) * 1e3,
+        outer_diameter_mm=od_gt * 1e3,
+        height_mm=h_gt * 1e3,
+        wall_thickness_mm=float(session.cell.clay_state().wall_thickness) * 1e3,
         goal_diameter_mm=od * 1e3,
         goal_height_mm=h * 1e3,
         bcd_mm_mean=float(np.mean(bcds)) if bcds else None,
         bcd_mm_min=float(np.min(bcds)) if bcds else None,
         n_demos=len(demos or []),
-        observations=n_obs,
-        chunks=chunks,
-        over_budget=over,
+        observations=session.observations,
+        chunks=len(inf_ms),
+        over_budget=over[0],
         stale_actions_dropped=int(stats.stale_actions_dropped),
         inference_ms_median=float(np.median(inf_ms)) if inf_ms else None,
         inference_ms_max=float(np.max(inf_ms)) if inf_ms else None,
         overruns=int(stats.overruns),
         safety_notes=notes,
-        final_points=None if last_obs is None else last_obs.points,
+        final_points=None if final is None else final.points,
     )

@@ -212,7 +212,8 @@ def train(
     )
 
     ddp = world > 1
-    if ddp and not torch.distributed.is_initialized():
+    own_group = ddp and not torch.distributed.is_initialized()
+    if own_group:
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
     torch.manual_seed(tc.seed)  # identical initial weights on every rank
     net = DiffusionPolicyNet(pc).to(device)
@@ -328,6 +329,8 @@ def train(
         out=out_dir,
         extra={"world_size": world, "device": str(device), "dataset_hash": samples.dataset_hash},
     )
+    if own_group:
+        torch.distributed.destroy_process_group()
     if writer:
         save_checkpoint(out_dir / LATEST, payload(final=False))
         save_checkpoint(out_dir / POLICY, payload(final=True))
