@@ -68,10 +68,28 @@ def _add_policies(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
+def _policies_command(args: argparse.Namespace, out) -> str:
+    """The command line that reproduces this run (every option spelled out, --resume dropped)."""
+    import shlex
+
+    parts = ["ropotter", "eval", "policies"]
+    if args.checkpoints:
+        parts += ["--checkpoints", args.checkpoints]
+    for c in args.checkpoint:
+        parts += ["--checkpoint", c]
+    for d in args.demos:
+        parts += ["--demos", d]
+    for flag in ("methods", "tasks", "masses", "n", "seconds", "seed", "workers", "clip_weights", "clip_model",
+                 "clip_variant", "render_size", "render_spp", "mesh_table", "mesh_duration"):
+        v = getattr(args, flag)
+        if v is not None:
+            parts += [f"--{flag.replace('_', '-')}", str(v)]
+    parts += ["--out", str(out), "--json"]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
 def _run_policies(args: argparse.Namespace) -> dict:
     import datetime
-    import shlex
-    import sys
     from pathlib import Path
 
     from ropotter_core.eval.policy_eval import PolicyEvalConfig
@@ -101,8 +119,7 @@ def _run_policies(args: argparse.Namespace) -> dict:
     cfg = PolicyEvalConfig(out=out, checkpoints=ck, demos=demos, methods=methods, tasks=tasks, masses_kg=masses,
                            n=args.n, seconds=args.seconds, seed=args.seed, workers=args.workers, resume=args.resume,
                            progress=not args.no_progress)
-    cmd = "ropotter " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["eval"] else None
-    commands = [cmd or f"ropotter eval policies --out {out}"]
+    commands = [_policies_command(args, out)]
     return run_policies_report(cfg, commands, clip_weights=args.clip_weights, clip_model=args.clip_model,
                                mesh=args.mesh_table, mesh_duration=args.mesh_duration,
                                render_cfg=RenderConfig(variant=args.clip_variant, width=args.render_size,

@@ -113,7 +113,9 @@ def load_demos(path: str | Path, task: str) -> DemoSet:
         raise ValueError(f"demonstrations {p} do not say which task their episodes are (no 'episodes' metadata)")
     if len(eps) < len(clouds):
         raise ValueError(f"demonstrations {p}: {len(eps)} episode records for {len(clouds)} episodes")
-    keep = [i for i, e in enumerate(eps[: len(clouds)]) if e.get("task") == task and e.get("label") != "failure"]
+    labels = list(root.attrs.get("labels", []))  # the console's relabelling wins over the recorded label
+    keep = [i for i, e in enumerate(eps[: len(clouds)])
+            if e.get("task") == task and (labels[i] if i < len(labels) else e.get("label")) != "failure"]
     if not keep:
         found = sorted({str(e.get("task")) for e in eps})
         raise ValueError(f"demonstrations {p} hold no successful {task!r} bowls (tasks found: {found})")

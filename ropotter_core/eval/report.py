@@ -135,7 +135,9 @@ def policy_table_md(res: dict) -> str:
             "|---|---|---|---|---|---|---|---|---|---|"]
     for t, ref in res["reference"].items():
         b = ref["bcd_mm"]
-        rows.append(f"| Demonstrations | {t} | 300 ± jitter | {ref['n_demos']} | {_fmt((ref.get('clip') or {}).get('median'), 3)} "
+        ms = [1e3 * m for m in (res["demos"].get(t) or {}).get("masses_kg", []) if np.isfinite(m)]
+        mass = f"{min(ms):.0f}–{max(ms):.0f}" if ms else "?"
+        rows.append(f"| Demonstrations | {t} | {mass} | {ref['n_demos']} | {_fmt((ref.get('clip') or {}).get('median'), 3)} "
                     f"| {_fmt(b['median'])} ({_fmt(b['q1'])}–{_fmt(b['q3'])}) | | | | |")
     for c in res["cells"]:
         od, h = (1e3 * x for x in TASKS[c["task"]])
@@ -162,6 +164,12 @@ def mesh_table_md(mesh: dict | None) -> str:
     for name, v in mesh["table"].items():
         rows.append(f"| {name} | {_fmt(v['cs_mm'])} | {_fmt(v['fp_mm'])} | {_fmt(v['gt_mm'])} |")
     return "\n".join(rows)
+
+
+def _beat(tg: dict) -> str:
+    if not tg["vs_dp3_at_250_350g"]:
+        return "not measured"
+    return "yes, everywhere" if tg["proposed_beat_dp3_everywhere"] else "no"
 
 
 def _vs(key: str, v: dict) -> str:
@@ -202,7 +210,7 @@ def write_report(res: dict, out: Path, commands: list[str], mesh: dict | None, f
            f"**{'met' if tg['all_methods_80pct_at_300g'] else 'NOT met'}** "
            f"({', '.join(f'{k} {_fmt(100 * v, 0)} %' for k, v in tg['within_tol_at_300g'].items()) or 'no data'})",
            f"- RoPotter-2D / -Mesh beat DP3 (lower median BCD) at 250 and 350 g: "
-           f"**{'yes, everywhere' if tg['proposed_beat_dp3_everywhere'] else 'no'}** "
+           f"**{_beat(tg)}** "
            f"({'; '.join(_vs(k, v) for k, v in tg['vs_dp3_at_250_350g'].items()) or 'no data'})",
            ""]
     if findings:

@@ -1,0 +1,121 @@
+"""`ropotter eval policies` end to end on real parts: tiny policies trained by `ropotter train` on a
+SYNTHETIC store, closed-loop rollouts in the simulated cell, mitsuba renders, a small random open_clip
+model loaded from a folder, the report folder; and its bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from app.cli import main
+from ropotter_core.eval.clip_backend import make_random_model
+from ropotter_core.eval.policy_eval import classify_failures, load_demos
+from ropotter_core.policy.synthetic import write_synthetic_dataset
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _label(path, tasks):
+    g = zarr.open_group(str(path), mode="r+")
+    g.attrs["episodes"] = [{"index": i, "task": t, "mass_kg": 0.3, "label": "success"} for i, t in enumerate(tasks)]
+    return path
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("evalpol")
+    store = _label(write_synthetic_dataset(d / "wide.zarr", n_episodes=3, ticks_per_episode=32), ["wide"] * 3)
+    tall_only = _label(write_synthetic_dataset(d / "tall.zarr", n_episodes=2, ticks_per_episode=16), ["tall"] * 2)
+    ck = d / "ckpts"
+    for enc in ("dp3", "2d"):
+        rc = main(["train", "--data", str(store), "--encoder", enc, "--out", str(ck / f"{enc}_wide"), "--steps", "2",
+                   "--batch-size", "4", "--down-dims", "16,32", "--warmup-steps", "1", "--no-progress", "--json"])
+        assert rc == 0
+    clip = make_random_model(d / "tinyclip")
+    return {"store": store, "tall": tall_only, "ckpts": ck, "clip": clip}
+
+
+ARGS = ["--methods", "dp3,2d,mesh", "--tasks", "wide", "--masses", "300", "--n", "1", "--seconds", "0.8",
+        "--workers", "1", "--mesh-table", "none", "--render-size", "32", "--render-spp", "1", "--no-progress", "--json"]
+
+
+def test_report_with_a_missing_checkpoint_and_resume(setup, tmp_path, capsys):
+    out = tmp_path / "rep"
+    argv = ["eval", "policies", "--checkpoints", str(setup["ckpts"]), "--demos", f"wide={setup['store']}",
+            "--clip-weights", str(setup["clip"]), "--out", str(out), *ARGS]
+    assert main(argv) == 0
+    s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert s["clip"] == "computed" and s["clip_weights"] == str(setup["clip"])
+    assert s["sweep"] == {"jobs": 2, "ran": 2, "reused": 0, "failed": {}}
+    # the mesh policy has no checkpoint: said so, and the other two cells are complete
+    assert any("RoPotter-Mesh wide" in p and "no checkpoint" in p for p in s["problems"])
+    assert s["cells"]["mesh_wide_300g"]["n"] == 0
+    res = json.loads((out / "results.json").read_text())
+    cells = {c["method"]: c for c in res["policies"]["cells"]}
+    for m in ("dp3", "2d"):
+        c = cells[m]
+        assert c["n"] == 1 and len(c["bcd_values_mm"]) == 3  # one bowl against each of the 3 demonstrated bowls
+        assert all(np.isfinite(c["bcd_values_mm"])) and c["bcd_mm"]["median"] > 0
+        assert -1.0 <= c["clip"]["median"] <= 1.0
+        r = c["rollouts"][0]
+        assert r["od_mm"] > 0 and r["height_mm"] > 0 and set(r["failures"]) <= {"collapse", "stuck", "safety_stop"}
+    assert res["policies"]["reference"]["wide"]["n_demos"] == 3
+    assert len(res["policies"]["reference"]["wide"]["bcd_values_mm"]) == 3  # the 3 distinct pairs
+    assert res["commands"][0].startswith("ropotter eval policies --checkpoints") and "--resume" not in res["commands"][0]
+    for f in ("report.md", "readme_snippet.md", "policy_bcd_boxplots.png", "clip_features.png"):
+        assert (out / f).stat().st_size > 0
+    md = (out / "report.md").read_text()
+    assert "Table II" in md and "RoPotter-Mesh" in md and "no checkpoint" in md and str(setup["clip"]) in md
+    assert len(list((out / "renders").glob("*.png"))) == 5  # 3 demos + 2 rollouts
+    # interrupted or not: --resume reuses every finished rollout, without it the folder is refused
+    assert main(argv) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main([*argv, "--resume"]) == 0
+    s2 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert s2["sweep"]["ran"] == 0 and s2["sweep"]["reused"] == 2
+    assert s2["cells"]["dp3_wide_300g"]["bcd_median_mm"] == s["cells"]["dp3_wide_300g"]["bcd_median_mm"]
+
+
+def test_other_task_demos_and_no_clip_weights_still_make_the_report(setup, tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("ROPOTTER_CLIP_WEIGHTS", raising=False)
+    out = tmp_path / "rep"
+    argv = ["eval", "policies", "--checkpoint", f"2d:wide={setup['ckpts'] / '2d_wide' / 'policy.pt'}",
+            "--demos", f"wide={setup['tall']}", "--methods", "2d", *ARGS[2:], "--out", str(out)]
+    assert main(argv) == 0
+    s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert s["clip"] == "skipped" and any("CLIP similarity skipped: no CLIP weights" in p for p in s["problems"])
+    assert any("no successful 'wide' bowls" in p and "tall" in p for p in s["problems"])
+    c = s["cells"]["2d_wide_300g"]
+    assert c["n"] == 1 and c["bcd_median_mm"] is None and c["od_mm_median"] > 0  # rolled out, not scored
+    md = (out / "report.md").read_text()
+    assert "**skipped**" in md and "no successful 'wide' bowls" in md
+
+
+def test_load_demos_and_bad_flags(setup, tmp_path):
+    d = load_demos(setup["store"], "wide")
+    assert len(d.clouds) == 3 and d.clouds[0].shape == (1024, 3)
+    with pytest.raises(ValueError, match="tasks found: \\['tall'\\]"):
+        load_demos(setup["tall"], "wide")
+    with pytest.raises(ValueError, match="do not exist"):
+        load_demos(tmp_path / "none.zarr", "wide")
+    assert main(["eval", "policies", "--checkpoint", "dp3-wide", "--out", str(tmp_path / "x")]) == 2
+    assert main(["eval", "policies", "--masses", "300,abc", "--out", str(tmp_path / "x")]) == 2
+    assert main(["eval", "policies", "--methods", "pointnet", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_failures_are_classified_from_the_rollout():
+    base = {"outer_diameter_mm": 90.0, "height_mm": 55.0, "initial_od_mm": 70.0, "initial_height_mm": 45.0,
+            "chunks": 10, "safety_notes": {"step limited 5.0 -> 4.0 mm": 3}}
+    assert classify_failures(base) == []
+    assert classify_failures(base | {"collapsed": True}) == ["collapse"]
+    assert classify_failures(base | {"chunks": 0}) == ["stuck"]
+    assert classify_failures(base | {"outer_diameter_mm": 70.5, "height_mm": 44.5}) == ["stuck"]
+    assert classify_failures(base | {"safety_notes": {"e-stop latched: operator e-stop": 4}}) == ["safety_stop"]
