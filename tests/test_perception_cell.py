@@ -98,3 +98,18 @@ def test_noisier_cameras_still_within_a_millimetre():
     rec = run_cell(cell, N_TICKS, static_path(side_finger_pose(cell, 0.002)))
     assert rec.angle_errors_deg().max() <= 1.0
     assert np.all(rec.merged_ucd_mm() <= 1.0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task,hidden", [("tall", "green"), ("wide", "blue")])
+def test_scripted_bowl_session_with_one_marker_hidden(task, hidden):
+    """20 s of bowl making: the finger moves, deforms the clay and half-hides the other marker."""
+    from ropotter_core.cell import bowl_trajectory
+
+    cell = make_cell(seed=8)
+    traj = bowl_trajectory(task, cell.config.clay, cell.config.finger, duration=20.0)
+    rec = run_cell(cell, 500, traj, hide=hidden)
+    assert rec.angle_errors_deg().max() <= 1.0
+    assert rec.lost_frames() <= 0.25 * len(rec.results)
+    u = rec.merged_ucd_mm()  # the clay changes within a revolution: the mean, not every one
+    assert np.median(u) <= 0.2 and u.mean() <= 0.5

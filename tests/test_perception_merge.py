@@ -199,3 +199,29 @@ def test_same_frames_give_the_same_observation():
     assert len(a) == len(b) == 1
     np.testing.assert_array_equal(a[0].points, b[0].points)
     np.testing.assert_array_equal(a[0].cross_section, b[0].cross_section)
+
+
+def test_revolved_finger_test_and_stale_points_dropped_at_merge():
+    from ropotter_core.perception.crop import inside_revolved_finger
+    from ropotter_core.types import FingerGeometry
+
+    fg = FingerGeometry()
+    pose = Pose(np.array([0.04, 0.0, 0.02]))  # vertical, tip 20 mm up, 40 mm from the axis
+    th = np.linspace(0, 2 * np.pi, 50, endpoint=False)
+    ring = lambda r, z: np.column_stack([r * np.cos(th), r * np.sin(th), np.full_like(th, z)])  # noqa: E731
+    assert inside_revolved_finger(ring(0.04, 0.05), fg, pose).all()  # on the swept circle, any azimuth
+    assert inside_revolved_finger(ring(0.04 + 0.007, 0.05), fg, pose).all()
+    assert not inside_revolved_finger(ring(0.04 + 0.008, 0.05), fg, pose).any()
+    assert not inside_revolved_finger(ring(0.04, 0.02 - 0.008), fg, pose).any()  # below the round tip
+    assert inside_revolved_finger(ring(0.04, 0.02 - 0.007), fg, pose).all()
+
+    # a cylinder of clay points; the finger's ring at r = 50 mm is stale after a full turn
+    rng = np.random.default_rng(13)
+    pts, _ = wheel_cloud(0.0, rng)
+    clay = pts[pts[:, 2] > 0.003]
+    finger = Pose(np.array([0.05, 0.0, 0.03]))
+    m = RevolutionMerger(finger=fg)
+    outs = [m.add(clay, 0.8 * i, 0.04 * i, finger_pose=finger) for i in range(9)]
+    rev = next(o for o in outs if o is not None)
+    assert not inside_revolved_finger(rev.dense_points, fg, finger, 0.001).any()
+    assert any(f.startswith("swept_by_finger:") for f in rev.observation.flags)

@@ -62,3 +62,29 @@ def clay_mask(
             inside = np.linalg.norm(p - (a + s[:, None] * ab), axis=1) < grow
             keep[idx[inside]] = False
     return keep
+
+
+def inside_revolved_finger(
+    points: np.ndarray, finger: FingerGeometry, finger_pose: Pose, margin: float = 0.0, n_samples: int = 64
+) -> np.ndarray:
+    """Mask of (N, 3) points (any orientation about the axis) inside the finger revolved about z.
+
+    A turning clay sees the finger sweep a solid of revolution: everything within ``radius`` of the
+    circle each axis point traces. In the (r, z) half-plane that is the union of discs of that radius
+    about the axis points' (r, z), sampled at ``n_samples`` points along the axis (for a 7.5 mm finger
+    100 mm long, the union's boundary is exact to 0.1 mm). Clay cannot be there once the finger has
+    passed, so merged points inside are stale views from before the finger carved them.
+    """
+    a, b = finger.segment(finger_pose)
+    s = np.linspace(0.0, 1.0, n_samples)[:, None]
+    axis = a + s * (b - a)
+    centres = np.column_stack([np.hypot(axis[:, 0], axis[:, 1]), axis[:, 2]])
+    rz = np.column_stack([np.hypot(points[:, 0], points[:, 1]), points[:, 2]])
+    grow = finger.radius + margin
+    lo, hi = centres.min(axis=0) - grow, centres.max(axis=0) + grow
+    cand = np.flatnonzero(np.all((rz >= lo) & (rz <= hi), axis=1))
+    out = np.zeros(len(points), dtype=bool)
+    if len(cand):
+        d2 = ((rz[cand, None, :] - centres[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+        out[cand] = d2 < grow**2
+    return out

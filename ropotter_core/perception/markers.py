@@ -18,8 +18,13 @@ the same marker seen edge-on by the side camera 10-40, and the centroid's error 
 (measured: sigma ~ ``centroid_k`` / n rad, 0.06 deg at n = 180, 0.5 deg at n = 30). Markers are fused
 with weights 1/sigma^2, and the frame's measurement updates a constant-rate Kalman filter on
 (angle, rate) with white angular-acceleration noise ``accel_noise`` (rad^2/s^3): two cameras at the
-same instant fuse exactly, a poor edge-on view cannot pull the angle away from a good one 40 ms
-earlier, and the wheel may still change speed. Measurements further than ``gate_sigmas`` from the
+same instant fuse exactly, and a poor view (edge-on, or a marker half hidden by the finger, whose
+centroid is biased) cannot pull the angle away from the good ones before it. ``accel_noise`` = 0.02
+lets the rate wander by 0.14 rad/s (0.75 % of 3 rev/s) per sqrt(s), enough for a motor settling
+under load over seconds; on scripted bowl sessions with one marker hidden it kept every frame within
+0.9 deg (1.0 gave 1.9 deg, 0.1 gave 1.25 deg). A wheel that changes speed faster needs a larger
+value: the filter lags a constant angular acceleration a by about a / omega_n^2, with
+omega_n = (accel_noise / measurement variance)^(1/4). Measurements further than ``gate_sigmas`` from the
 prediction are refused as outliers (flag ``angle_outlier``, no angle), at most twice in a row, then
 the filter re-acquires on the measurement (flag ``reacquired``).
 
@@ -163,7 +168,7 @@ class WheelAngleTracker:
         self,
         expected_rate_hz: float = 3.0,
         rate_sigma_hz: float = 3.0,
-        accel_noise: float = 1.0,
+        accel_noise: float = 0.02,
         centroid_k: float = 0.2,
         max_disagreement: float = np.radians(10.0),
         gate_sigmas: float = 6.0,

@@ -43,7 +43,7 @@ class PerceptionConfig:
     crop: CropConfig = field(default_factory=CropConfig)
     revolution: RevolutionConfig = field(default_factory=RevolutionConfig)
     expected_rate_hz: float = 3.0  # the wheel's nominal rate, the unwrapping prior (+ is counter-clockwise)
-    accel_noise: float = 1.0  # rad^2/s^3, how fast the wheel rate may wander (the angle filter)
+    accel_noise: float = 0.02  # rad^2/s^3, how fast the wheel rate may wander (markers.py: filtering)
 
 
 @dataclass(frozen=True)
@@ -88,7 +88,7 @@ class Perception:
     def reset(self) -> None:
         """Forget the reference, the track and the buffer (new clay, new session)."""
         self.tracker = WheelAngleTracker(self.config.expected_rate_hz, accel_noise=self.config.accel_noise)
-        self.merger = RevolutionMerger(self.config.revolution)
+        self.merger = RevolutionMerger(self.config.revolution, self.config.finger)
         self.last_t: float | None = None
         self._camera_t: dict[str, float] = {}
         self.last_observation: Observation | None = None

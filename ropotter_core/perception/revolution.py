@@ -22,6 +22,12 @@ clearance, a speckle) never does, and FPS, which picks the most isolated points 
 exactly those into the 1,024. With 5x the default depth noise this keeps the observation's UCD at
 0.5 mm instead of 3 mm; at the default noise it drops ~15 % of the voxels, all from the edges.
 
+Stale points: the clay changes while a window fills; whatever the finger has carved since a frame was
+taken is still in that frame. At the merge, voxels inside the finger revolved about the axis at its
+latest pose (grown by ``swept_finger_margin``) are dropped: after a full turn the finger has swept that
+ring and no clay can be there (``crop.inside_revolved_finger``). Windows that did not turn fully keep
+them (a stopped wheel does not sweep).
+
 Coverage: the fraction of ``coverage_bins`` azimuth sectors (in the clay's frame) holding merged
 points; below ``min_coverage`` the observation is flagged ``low_coverage``.
 """
@@ -36,8 +42,9 @@ from ropotter_core.data.schema import CS_SIZE, N_POINTS
 from ropotter_core.geometry.fps import farthest_point_sample
 from ropotter_core.geometry.planar import rotate_z
 from ropotter_core.geometry.voxel import VoxelSums
+from ropotter_core.perception.crop import inside_revolved_finger
 from ropotter_core.perception.cross_section import cross_section
-from ropotter_core.types import Observation, Pose
+from ropotter_core.types import FingerGeometry, Observation, Pose
 
 TWO_PI = 2 * np.pi
 
@@ -52,6 +59,7 @@ class RevolutionConfig:
     min_coverage: float = 0.9
     min_points: int = 32  # fewer merged voxels: not an observation (flagged, nothing emitted)
     min_voxel_count: int = 2  # merged voxels hit by fewer raw points are dropped as noise (see above)
+    swept_finger_margin: float | None = 0.001  # m; None: keep points inside the revolved finger
 
     def __post_init__(self) -> None:
         if not self.voxel > 0:
@@ -77,8 +85,9 @@ class Revolution:
 class RevolutionMerger:
     """Accumulates de-rotated frames and emits one merged Revolution per wheel turn."""
 
-    def __init__(self, config: RevolutionConfig | None = None) -> None:
+    def __init__(self, config: RevolutionConfig | None = None, finger: FingerGeometry | None = None) -> None:
         self.config = config or RevolutionConfig()
+        self.finger = finger or FingerGeometry()
         self._reset_window()
         self._anchor: float | None = None
         self.n_emitted = 0
@@ -184,7 +193,15 @@ class RevolutionMerger:
         if len(merged) < cfg.min_points:
             return None
         assert self._a0 is not None
-        dense = rotate_z(merged.centroids(), self._a0)
+        dense = merged.centroids()
+        if complete and self._finger is not None and cfg.swept_finger_margin is not None:
+            stale = inside_revolved_finger(dense, self.finger, self._finger, cfg.swept_finger_margin)
+            if stale.any():
+                dense = dense[~stale]
+                flags.append(f"swept_by_finger:{int(stale.sum())}")
+        if len(dense) < cfg.min_points:
+            return None
+        dense = rotate_z(dense, self._a0)
         idx = farthest_point_sample(dense, cfg.n_points)
         pts = dense[idx]
         if len(pts) < cfg.n_points:  # pad by repeating real points (a set, for max-pooling encoders)
