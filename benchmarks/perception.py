@@ -5,8 +5,8 @@ default noise); every frame goes through perception. Reported:
 
 - ``frame_ms``: median time of one frame through back-projection, marker tracking, cropping,
   de-rotation and the per-frame voxel reduction (target <= 3);
-- ``merge_ms``: median time to merge a full revolution's window, FPS to 1,024 points and the
-  cross-section (target <= 15);
+- ``merge_ms``: median time to merge a full revolution's window (voxel means, noise and swept-finger
+  filters), FPS to 1,024 points and the cross-section (target <= 15);
 - ``fps_ratio_vs_open3d``: our FPS time over Open3D's exact ``farthest_point_down_sample`` on the same
   input, the merged revolution cloud FPS runs on in the pipeline (target <= 1.0); also on the raw
   (unreduced) revolution cloud, and the coverage radius of ours over exact FPS's;
@@ -92,15 +92,19 @@ def run(args: argparse.Namespace) -> dict:
 
     # --- merge + FPS on one full revolution, replayed into a fresh buffer
     rev, _ = rec.revolutions[0]
-    window = [r for r in rec.results if r.accepted and rev.start_t <= r.t <= rev.observation.t]
-    merger = RevolutionMerger()
+    window = [
+        (r, pose)
+        for r, pose in zip(rec.results, rec.finger_poses, strict=True)
+        if r.accepted and rev.start_t <= r.t <= rev.observation.t
+    ]
+    merger = RevolutionMerger(finger=cell.config.finger)
     raw = []
-    for r in window:
+    for r, pose in window:
         pr = rotate_z(r.clay_points, -r.angle)
         raw.append(pr)
-        merger.add(pr, r.angle, r.t)
-    merge_ms, merge_cpu_ms = _median_ms(merger.peek, args.repeats)
-    dense = merger.peek().dense_points
+        merger.add(pr, r.angle, r.t, r.camera_id, pose)
+    merge_ms, merge_cpu_ms = _median_ms(lambda: merger.peek(complete=True), args.repeats)
+    dense = merger.peek(complete=True).dense_points
     raw_cloud = np.concatenate(raw)
 
     def o3d_fps(p):

@@ -161,12 +161,13 @@ class RevolutionMerger:
             return 0
         return int(np.floor(abs(angle - self._anchor) / TWO_PI + 1e-9))
 
-    def peek(self) -> Revolution | None:
-        """The merge of the window as it stands, without closing it (for previews and benchmarks)."""
+    def peek(self, complete: bool = False) -> Revolution | None:
+        """The merge of the window as it stands, without closing it (for previews and benchmarks;
+        ``complete`` merges it as if its revolution had ended)."""
         if self._a0 is None:
             return None
         n = self.n_emitted
-        out = self._emit(complete=False)
+        out = self._emit(complete=complete)
         self.n_emitted = n
         return out
 
