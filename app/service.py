@@ -17,6 +17,7 @@ import importlib.util
 import io
 import queue
 import secrets
+import sys
 import threading
 import time
 import zipfile
@@ -59,6 +60,7 @@ class ServiceConfig:
     task: str = "wide"
     mass_kg: float = 0.30
     start_loop: bool = True
+    gil_switch_s: float | None = 0.001  # sys.setswitchinterval for this process (None: leave it)
     record_frames: bool = True  # raw camera frames in each episode (replay runs perception on them)
 
     def __post_init__(self) -> None:
@@ -306,6 +308,10 @@ class CellService:
         """Build the loop from the pieces present and start its thread (what is missing stays reported)."""
         self.config.sessions_dir.mkdir(parents=True, exist_ok=True)
         self._stop_evt.clear()
+        if self.config.gil_switch_s is not None:
+            # The loop thread wakes from its sleep needing the GIL; with Python's default 5 ms switch
+            # interval a busy worker or websocket thread can hold it for a whole jitter budget.
+            sys.setswitchinterval(self.config.gil_switch_s)
         if self._worker is None:
             self._worker = threading.Thread(target=self._work_loop, name="ropotter-worker", daemon=True)
             self._worker.start()
@@ -904,8 +910,8 @@ class CellService:
     def start_rollout(self, checkpoint: str, client: str | None = None) -> None:
         self.arbiter.check(client)
         check_name(checkpoint, "checkpoint")
-        path = self.config.checkpoints_dir / checkpoint
-        if not path.exists():
+        path = _checkpoint_file(self.config.checkpoints_dir / checkpoint)
+        if path is None:
             known = ", ".join(c["name"] for c in self.checkpoints()) or "none"
             raise FileNotFoundError(f"unknown checkpoint {checkpoint!r} in {self.config.checkpoints_dir} (known: {known})")
         st = self._rollout_status()
@@ -987,11 +993,12 @@ class CellService:
         root = self.config.checkpoints_dir
         if not root.is_dir():
             return []
-        return [
-            {"name": p.name, "modified": p.stat().st_mtime}
-            for p in sorted(root.iterdir())
-            if not p.name.startswith(".")
-        ]
+        out = []
+        for p in sorted(root.iterdir()):
+            f = _checkpoint_file(p)
+            if f is not None:
+                out.append({"name": p.name, "modified": f.stat().st_mtime})
+        return out
 
     # ----------------------------------------------------------------- publishing
     def _publish(self, snap: Snapshot, scene: SceneData | None = None) -> None:
@@ -1029,6 +1036,17 @@ def _store_summary(p: Path) -> tuple[int | None, list[str]]:
         return n, [str(x) for x in labels] if isinstance(labels, list) else []
     except Exception:
         return None, []
+
+
+def _checkpoint_file(p: Path) -> Path | None:
+    """A checkpoint is a `*.pt` file or a `ropotter train --out` folder (its policy.pt)."""
+    if p.name.startswith("."):
+        return None
+    if p.is_file() and p.suffix == ".pt":
+        return p
+    if p.is_dir() and (p / "policy.pt").is_file():
+        return p / "policy.pt"
+    return None
 
 
 def _file_chunks(p: Path, size: int = 1 << 16) -> Iterator[bytes]:

@@ -94,6 +94,8 @@ def test_download_refuses_paths(client, dirs):
 def test_unknown_checkpoint_is_a_clear_404(client, dirs):
     dirs[1].mkdir(parents=True)
     (dirs[1] / "wide_dp3").mkdir()
+    (dirs[1] / "wide_dp3" / "policy.pt").write_bytes(b"")  # a `ropotter train --out` folder
+    (dirs[1] / "notes").mkdir()  # a folder without policy.pt is not a checkpoint
     r = client.post("/api/rollout/start", json={"checkpoint": "nope"})
     assert r.status_code == 404
     assert "unknown checkpoint 'nope'" in r.json()["detail"] and "wide_dp3" in r.json()["detail"]

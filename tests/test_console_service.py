@@ -162,3 +162,35 @@ def test_reset_clay_changes_mass_and_refuses_bad_input(svc):
     svc.reset_clay(0.35, "wide", "op")
     assert volume_after_next_ticks() == pytest.approx(v25 * 0.35 / 0.25, rel=0.01)
     assert np.isfinite(svc.snapshot().clay.outer_diameter)
+
+
+def test_rollout_runs_a_trained_checkpoint_and_refuses_bad_ones(svc, tmp_path, capsys):
+    if not svc.available("policy") or svc._perception is None:
+        pytest.skip("policy or perception unavailable")
+    from app.cli import main
+    from ropotter_core.policy.synthetic import write_synthetic_dataset
+
+    data = write_synthetic_dataset(tmp_path / "syn.zarr", n_episodes=2, ticks_per_episode=32)
+    out = svc.config.checkpoints_dir / "tiny_2d"
+    rc = main(["train", "--data", str(data), "--encoder", "2d", "--out", str(out), "--steps", "2",
+               "--batch-size", "4", "--down-dims", "16,32", "--warmup-steps", "1", "--no-progress", "--json"])  # fmt: skip
+    capsys.readouterr()
+    assert rc == 0 and "tiny_2d" in [c["name"] for c in svc.checkpoints()]
+    (svc.config.checkpoints_dir / "broken.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="broken.pt"):
+        svc.start_rollout("broken.pt", "op")
+    with pytest.raises(FileNotFoundError, match="unknown checkpoint 'nope'"):
+        svc.start_rollout("nope", "op")
+    with pytest.raises(NotOperator):
+        svc.start_rollout("tiny_2d", "watcher")
+    assert not svc.state_dict()["rollout"]["active"]
+    svc.start_rollout("tiny_2d", "op")
+    try:
+        st = wait_until(lambda: svc.state_dict()["rollout"]["chunks"] >= 1 and svc.state_dict(), 60, what="a chunk")
+        assert st["rollout"]["active"] and st["rollout"]["last_inference_ms"] > 0
+        sc = svc.scene()
+        assert sc.chunk_positions.shape == (8, 3) and np.all(np.isfinite(sc.chunk_positions))
+        wait_until(lambda: svc.snapshot().target_source == "policy", 30, what="the loop executing the chunk")
+    finally:
+        svc.stop_rollout("op")
+    assert not svc.state_dict()["rollout"]["active"]

@@ -65,6 +65,8 @@ def _add_policies(p: argparse.ArgumentParser) -> None:
     p.add_argument("--render-spp", type=int, default=16, help="mitsuba samples per pixel")
     p.add_argument("--mesh-table", default="full", choices=("full", "quick", "none"), help="Table I in the report")
     p.add_argument("--mesh-duration", type=float, default=60.0, help="seconds per Table I session")
+    p.add_argument("--made-with", action="append", default=[], metavar="CMD",
+                   help="a command that made the inputs (e.g. the `ropotter demos` line), listed in the report")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -123,7 +125,8 @@ def _run_policies(args: argparse.Namespace) -> dict:
     return run_policies_report(cfg, commands, clip_weights=args.clip_weights, clip_model=args.clip_model,
                                mesh=args.mesh_table, mesh_duration=args.mesh_duration,
                                render_cfg=RenderConfig(variant=args.clip_variant, width=args.render_size,
-                                                        height=args.render_size, spp=args.render_spp))
+                                                        height=args.render_size, spp=args.render_spp),
+                               made_with=tuple(args.made_with))
 
 
 SUITES = {"mesh": ("RoPotter-Mesh reconstruction ablation (Table I)", _add_mesh, _run_mesh)}
