@@ -83,7 +83,9 @@ def run(args: argparse.Namespace) -> dict:
     n_ticks = int(np.ceil(args.revolutions / cell.wheel.config.rate_hz / 0.04))
     rec = run_cell(cell, n_ticks, static_path(side_finger_pose(cell, 0.002)), progress=True)
     cell_h = make_cell(seed=args.seed + 1)
-    rec_hidden = run_cell(cell_h, n_ticks, static_path(side_finger_pose(cell_h, 0.002)), hide="green", progress=True)
+    rec_hidden = run_cell(
+        cell_h, n_ticks, static_path(side_finger_pose(cell_h, 0.002)), hide="green", progress=True
+    )
     frame_ms = 1e3 * float(np.median(rec.frame_s[4:]))
     frame_cpu_ms = 1e3 * float(np.median(rec.frame_cpu_s[4:]))
     err = rec.angle_errors_deg()
@@ -116,7 +118,9 @@ def run(args: argparse.Namespace) -> dict:
         lambda: farthest_point_sample(raw_cloud, 1024), o3d_fps(raw_cloud), max(3, args.repeats // 3)
     )
     q = dense[farthest_point_sample(dense, 1024)]
-    exact = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(dense)).farthest_point_down_sample(1024).points)
+    exact = np.asarray(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(dense)).farthest_point_down_sample(1024).points
+    )
     cov_ratio = coverage_radius(dense, q) / coverage_radius(dense, exact)
 
     # --- Chamfer: ours vs cKDTree both directions, 1,024 vs 1,024

@@ -70,7 +70,9 @@ def test_ucd_to_revolved_is_the_distance_to_the_surface_of_revolution():
     rng = np.random.default_rng(0)
     th = rng.uniform(0, 2 * np.pi, 500)
     off = rng.uniform(-0.002, 0.002, 500)
-    pts = np.column_stack([(0.05 + off) * np.cos(th), (0.05 + off) * np.sin(th), rng.uniform(0.01, 0.05, 500)])
+    pts = np.column_stack(
+        [(0.05 + off) * np.cos(th), (0.05 + off) * np.sin(th), rng.uniform(0.01, 0.05, 500)]
+    )
     assert ucd_to_revolved(pts, prof) == pytest.approx(np.abs(off).mean(), abs=2e-6)
     # mirrored (x < 0) halves of a cross-section count as the same radius
     assert ucd_to_revolved(pts, prof * [-1, 1]) == pytest.approx(np.abs(off).mean(), abs=2e-6)

@@ -86,7 +86,9 @@ def test_no_finger_points_left_with_the_finger_pressed_into_the_wall():
             return super().process(frame, None)
 
     cell2 = make_cell(seed=5)
-    rec2 = run_cell(cell2, N_TICKS, static_path(pose), perception=NoFingerPose(PerceptionConfig(finger=finger)))
+    rec2 = run_cell(
+        cell2, N_TICKS, static_path(pose), perception=NoFingerPose(PerceptionConfig(finger=finger))
+    )
     assert min(finger_band_count(r.observation.points, pose, finger) for r, _ in rec2.revolutions) > 100
 
 

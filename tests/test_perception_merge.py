@@ -88,7 +88,9 @@ def test_nan_extrinsics_frame_is_flagged():
     T[0, 3] = np.nan
     f = CameraFrame("top", np.ones((3, 4), np.uint16), 0.001, np.zeros((3, 4, 3), np.uint8), K, T, 0.0)
     assert Perception().process(f, None).flags == ("non_finite",)
-    blank = CameraFrame("top", np.zeros((3, 4), np.uint16), 0.001, np.zeros((3, 4, 3), np.uint8), K, np.eye(4), 0.0)
+    blank = CameraFrame(
+        "top", np.zeros((3, 4), np.uint16), 0.001, np.zeros((3, 4, 3), np.uint8), K, np.eye(4), 0.0
+    )
     assert Perception().process(blank, None).flags == ("empty",)
 
 
@@ -128,7 +130,9 @@ def test_merger_timeout_window_and_flush():
 def test_observation_is_in_the_revolution_start_orientation():
     """A non-symmetric lump: the emitted cloud matches the lump as it stood at the window's start."""
     rng = np.random.default_rng(10)
-    lump = np.column_stack([0.03 + 0.01 * rng.random(4000), 0.01 * rng.random(4000), 0.01 + 0.02 * rng.random(4000)])
+    lump = np.column_stack(
+        [0.03 + 0.01 * rng.random(4000), 0.01 * rng.random(4000), 0.01 + 0.02 * rng.random(4000)]
+    )
     m = RevolutionMerger()
     angles = 0.3 + np.arange(10) * 0.75
     outs = [m.add(lump, a, 0.04 * i) for i, a in enumerate(angles)]
@@ -136,7 +140,10 @@ def test_observation_is_in_the_revolution_start_orientation():
     assert rev.start_angle == pytest.approx(0.3)
     right = ucd(rev.dense_points, rotate_z(lump, 0.3))
     assert right < 0.001  # voxel means of the lump, in place
-    assert ucd(rev.dense_points, lump) > 5 * right and ucd(rev.dense_points, rotate_z(lump, angles[-2])) > 5 * right
+    assert (
+        ucd(rev.dense_points, lump) > 5 * right
+        and ucd(rev.dense_points, rotate_z(lump, angles[-2])) > 5 * right
+    )
 
 
 def test_ray_cache_matches_camera_frame_to_points():

@@ -90,7 +90,9 @@ class RunRecord:
         ref = next(i for i, r in enumerate(self.results) if r.angle is not None)
         t0 = self.true_angles[ref]
         err = [
-            r.angle - (a - t0) for r, a in zip(self.results, self.true_angles, strict=True) if r.angle is not None
+            r.angle - (a - t0)
+            for r, a in zip(self.results, self.true_angles, strict=True)
+            if r.angle is not None
         ]
         return np.degrees(np.abs(np.asarray(err)))
 

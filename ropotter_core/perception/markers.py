@@ -177,7 +177,11 @@ class WheelAngleTracker:
         for name, v in (("expected_rate_hz", expected_rate_hz), ("rate_sigma_hz", rate_sigma_hz)):
             if not np.isfinite(v):
                 raise ValueError(f"{name} must be finite, got {v}")
-        for name, v in (("accel_noise", accel_noise), ("centroid_k", centroid_k), ("gate_sigmas", gate_sigmas)):
+        for name, v in (
+            ("accel_noise", accel_noise),
+            ("centroid_k", centroid_k),
+            ("gate_sigmas", gate_sigmas),
+        ):
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive, got {v}")
         self.expected_rate = 2 * np.pi * float(expected_rate_hz)
@@ -234,13 +238,17 @@ class WheelAngleTracker:
             self._ref_var = {k: self._marker_var(d.n) for k, d in dets.items()}
             self.angle, self.rate, self.t, self.t_ref = 0.0, self.expected_rate, t, t
             self._P = np.diag([min(self._ref_var.values()), self.rate_var0])
-            return AngleEstimate(t, 0.0, tuple(sorted(dets)), ("reference",), float(np.sqrt(self._P[0, 0])), self.rate)
+            return AngleEstimate(
+                t, 0.0, tuple(sorted(dets)), ("reference",), float(np.sqrt(self._P[0, 0])), self.rate
+            )
         if t == self.t_ref:  # another view of the reference instant: keep each marker's best reference
             for k, d in dets.items():
                 v = self._marker_var(d.n)
                 if v < self._ref_var.get(k, np.inf):
                     self.references[k], self._ref_var[k] = self._unit(d.xy), v
-            return AngleEstimate(t, 0.0, tuple(sorted(dets)), ("reference",), float(np.sqrt(self._P[0, 0])), self.rate)
+            return AngleEstimate(
+                t, 0.0, tuple(sorted(dets)), ("reference",), float(np.sqrt(self._P[0, 0])), self.rate
+            )
 
         flags: list[str] = []
         x, P = self._predict(t)
@@ -290,4 +298,6 @@ class WheelAngleTracker:
                 u = self._unit(d.xy)
                 self.references[k] = np.array([c * u[0] - s_ * u[1], s_ * u[0] + c * u[1]])
                 self._ref_var[k] = self._marker_var(d.n) + P[0, 0]
-        return AngleEstimate(t, self.angle, tuple(sorted(meas)), tuple(flags), float(np.sqrt(P[0, 0])), self.rate)
+        return AngleEstimate(
+            t, self.angle, tuple(sorted(meas)), tuple(flags), float(np.sqrt(P[0, 0])), self.rate
+        )

@@ -112,7 +112,9 @@ class Perception:
         c = self.config
         return c.markers.max_height, c.crop.wheel_clearance, c.crop.max_height
 
-    def _split_cloud(self, points: np.ndarray, colors: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def _split_cloud(
+        self, points: np.ndarray, colors: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Clay candidates (by height, not marker-coloured) and each marker's candidate points."""
         mh, lo, hi = self._z_bounds()
         z = points[:, 2]
@@ -145,14 +147,18 @@ class Perception:
             raise ValueError(f"frame must be a CameraFrame, got {type(frame).__name__}")
         depth, color = np.asarray(frame.depth), np.asarray(frame.color)
         if depth.ndim != 2 or color.shape != (*depth.shape, 3):
-            raise ValueError(f"frame depth (H, W) and color (H, W, 3) must match, got {depth.shape}, {color.shape}")
+            raise ValueError(
+                f"frame depth (H, W) and color (H, W, 3) must match, got {depth.shape}, {color.shape}"
+            )
         if np.shape(frame.T_W_C) != (4, 4):
             raise ValueError(f"frame T_W_C must be 4x4, got shape {np.shape(frame.T_W_C)}")
         pre = self._precheck(frame.t, finger_pose, frame.camera_id, frame.index)
         if pre is not None:
             return pre
         if not (np.all(np.isfinite(frame.T_W_C)) and np.isfinite(frame.depth_scale)):
-            return self._rejected("non_finite", frame.t, frame.camera_id, frame.index, int(np.count_nonzero(depth)))
+            return self._rejected(
+                "non_finite", frame.t, frame.camera_id, frame.index, int(np.count_nonzero(depth))
+            )
         clay, markers, n_valid = self._split_frame(frame)
         if n_valid == 0:
             return self._rejected("empty", frame.t, frame.camera_id, frame.index, 0)
@@ -221,10 +227,22 @@ class Perception:
         if est.angle is None:
             self.n_rejected += 1
             self.merger.note_dropped()
-            return FrameResult(float(t), camera_id, index, None, (), detections, n_returns, clay, False, est.flags)
+            return FrameResult(
+                float(t), camera_id, index, None, (), detections, n_returns, clay, False, est.flags
+            )
         rev = self.merger.add(rotate_z(clay, -est.angle), est.angle, float(t), camera_id, finger_pose)
         if rev is not None:
             self.last_observation = rev.observation
         return FrameResult(
-            float(t), camera_id, index, est.angle, est.markers, detections, n_returns, clay, True, est.flags, rev
+            float(t),
+            camera_id,
+            index,
+            est.angle,
+            est.markers,
+            detections,
+            n_returns,
+            clay,
+            True,
+            est.flags,
+            rev,
         )
