@@ -9,6 +9,7 @@ before any noise or colour. Our renderer casts only what can change and reuses t
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -58,12 +59,13 @@ def run(args: argparse.Namespace) -> dict:
     clay = ClayModel(clay_cfg, cfg.wheel.radius, seed=cfg.seed)
     prev = traj(0.0)
     poses = [traj(i * args.dt) for i in range(n_ticks + 1)]
-    wall = 0.0
+    wall = cpu = 0.0
     for i in tqdm(range(1, n_ticks + 1), desc="clay", leave=False):
         p = poses[i]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         clay.step(finger, prev, p)
         wall += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         prev = p
     st = clay.state()
     clay_steps_per_s = n_ticks / wall
@@ -78,12 +80,13 @@ def run(args: argparse.Namespace) -> dict:
     state = cell.clay_state()
     cams = cell.cameras
     cams.render(state, 0.0, poses[half], 0.0)
-    t_changed, t_cached = [], []
+    t_changed, t_cached, c_changed = [], [], []
     for k in tqdm(range(args.frames), desc="cameras", leave=False):
         cams._scene_key = None  # as if the clay had just changed: rebuild its scene
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         cams.render(state, 0.1 * k, poses[half], 0.0)
         t_changed.append(time.perf_counter() - t0)
+        c_changed.append(time.process_time() - c0)
         t0 = time.perf_counter()
         cams.render(state, 0.1 * k + 0.05, poses[half], 0.0)
         t_cached.append(time.perf_counter() - t0)
@@ -101,10 +104,11 @@ def run(args: argparse.Namespace) -> dict:
     # 3) the whole cell: clay + both cameras at 25 Hz, against the clock
     cell = Cell(cfg)
     n_frames = 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in tqdm(range(1, n_ticks + 1), desc="cell", leave=False):
         n_frames += len(cell.step(args.dt, poses[i]).frames)
     wall_cell = time.perf_counter() - t0
+    cpu_cell = time.process_time() - c0
     rtf = (n_ticks * args.dt) / wall_cell
     final = cell.clay_state()
 
@@ -113,13 +117,16 @@ def run(args: argparse.Namespace) -> dict:
         "mass_kg": args.mass,
         "clay_steps_per_s": clay_steps_per_s,
         "clay_step_ms": 1e3 * wall / n_ticks,
+        "clay_steps_per_s_cpu": n_ticks / cpu,
         "camera_frame_ms": cam_ms,
+        "camera_frame_cpu_ms": 1e3 * float(np.median(c_changed)),
         "camera_frame_cached_ms": cam_cached_ms,
         "o3d_full_cast_ms": ref_ms,
         "camera_vs_o3d_ratio": cam_ms / ref_ms,
         "camera_cached_vs_o3d_ratio": cam_cached_ms / ref_ms,
         "volume_rel_error": vol_err,
         "realtime_factor": rtf,
+        "realtime_factor_cpu": (n_ticks * args.dt) / cpu_cell,
         "cell_tick_ms": 1e3 * wall_cell / n_ticks,
         "frames_rendered": n_frames,
         "clay_scene_builds": cell.cameras.scene_builds,
@@ -127,6 +134,8 @@ def run(args: argparse.Namespace) -> dict:
         "final_height_mm": 1e3 * final.height,
         "final_wall_thickness_mm": 1e3 * final.wall_thickness,
         "collapsed": final.collapsed,
+        "load_average_1min": os.getloadavg()[0],
+        "note": "wall-clock figures count time lost to other processes; *_cpu use this process's CPU time",
         "targets": {
             "clay_steps_per_s": f">= {TARGETS['clay_steps_per_s']:g}",
             "volume_rel_error": f"<= {TARGETS['volume_rel_error']:g}",

@@ -186,9 +186,25 @@ class _CameraRays:
         # wheel-top pixels that can show a marker: near the marker circle
         r = np.hypot(p[:, 0], p[:, 1])
         near = top & (np.abs(r - wheel.marker_radius) <= wheel.marker_size * 0.75)
-        self.marker_px = np.flatnonzero(near)
-        self.marker_xy = p[near, :2]
-        self.marker_shade = self.bg_shade[near]
+        px = np.flatnonzero(near)
+        theta = np.arctan2(p[near, 1], p[near, 0])
+        order = np.argsort(theta)
+        self.marker_px = px[order]
+        self.marker_xy = p[near, :2][order]
+        self.marker_theta = theta[order]
+        self.marker_shade = self.bg_shade[near][order]
+        self.marker_halfangle = np.arctan2(wheel.marker_size * 0.75, wheel.marker_radius - wheel.marker_size)
+
+    def marker_candidates(self, centre_angle: float) -> np.ndarray:
+        """Indices into marker_px within the marker's angular window around ``centre_angle``."""
+        th, h = self.marker_theta, self.marker_halfangle
+        c = (centre_angle + np.pi) % (2 * np.pi) - np.pi
+        out = []
+        for shift in (-2 * np.pi, 0.0, 2 * np.pi):
+            i0, i1 = np.searchsorted(th, [c - h + shift, c + h + shift])
+            if i1 > i0:
+                out.append(np.arange(i0, i1))
+        return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
 
     def box(self, points_w: np.ndarray, margin: int = 2) -> tuple[int, int, int, int]:
         """Image rectangle (v0, v1, u0, u1) that holds the projection of ``points_w`` (N,3)."""
@@ -203,6 +219,12 @@ class _CameraRays:
         v0 = int(max(np.floor(v.min()) - margin, 0))
         v1 = int(min(np.ceil(v.max()) + margin + 1, self.cam.height))
         return v0, max(v1, v0), u0, max(u1, u0)
+
+    def rect(self, per_pixel: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+        """Rows of a per-pixel (HW, C) array inside an image rectangle, in box_pixels order."""
+        v0, v1, u0, u1 = box
+        H, W = self.cam.height, self.cam.width
+        return per_pixel.reshape(H, W, -1)[v0:v1, u0:u1].reshape(-1, per_pixel.shape[1])
 
     def box_pixels(self, box: tuple[int, int, int, int]) -> np.ndarray:
         """Flat pixel indices of an image rectangle."""
@@ -222,6 +244,18 @@ def _edges(img: np.ndarray, jump: float) -> np.ndarray:
     return edge
 
 
+def _lut(rgb) -> np.ndarray:
+    """(256, 3) uint8: the colour at brightness k / 255."""
+    return np.clip(np.outer(np.arange(256) / 255.0, np.asarray(rgb, float)), 0, 255).astype(np.uint8)
+
+
+_LUTS = {name: _lut(rgb) for name, rgb in {"clay": CLAY_COLOR, "finger": FINGER_COLOR, **MARKER_COLORS}.items()}
+
+
+def _paint(color: np.ndarray, px: np.ndarray, lut: np.ndarray, shade: np.ndarray) -> None:
+    color[px] = lut[(shade * 255.0).astype(np.uint8)]
+
+
 def _shade(normal: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Two-sided Lambert with ambient: how bright a surface looks along ray directions d."""
     lam = np.abs(normal @ LIGHT_DIR)
@@ -229,41 +263,46 @@ def _shade(normal: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 
 def ray_capsule(o: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
-    """First hit parameter t (inf for a miss) and unit normals of rays o + t d against a capsule."""
-    n = len(d)
-    o = np.broadcast_to(o, d.shape)
-    L = np.linalg.norm(b - a)
+    """First hit parameter t (inf for a miss) and unit normals of rays o + t d (one origin) against a capsule."""
+    o = np.asarray(o, dtype=float).reshape(3)
+    L = float(np.linalg.norm(b - a))
     w = (b - a) / L
+    rr = rho * rho
+    n = len(d)
     t_best = np.full(n, np.inf)
-    nrm = np.zeros((n, 3))
+    # body: |(o - a + t d) perpendicular to w| = rho; the origin terms are the same for every ray
     ao = o - a
-    dw = d @ w
     aow = ao @ w
+    aop = ao - aow * w
+    dw = d @ w
     dp = d - dw[:, None] * w
-    aop = ao - aow[:, None] * w
     qa = np.einsum("ij,ij->i", dp, dp)
-    qb = 2 * np.einsum("ij,ij->i", aop, dp)
-    qc = np.einsum("ij,ij->i", aop, aop) - rho * rho
-    disc = qb * qb - 4 * qa * qc
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tc = (-qb - np.sqrt(np.maximum(disc, 0))) / (2 * qa)
-    s = aow + tc * dw
-    ok = (disc > 0) & (qa > 1e-18) & (tc > 0) & (s >= 0) & (s <= L)
-    t_best[ok] = tc[ok]
-    pc = ao[ok] + tc[ok, None] * d[ok]
-    nrm[ok] = pc - (pc @ w)[:, None] * w
-    dd = np.einsum("ij,ij->i", d, d)
-    for c in (a, b):
-        oc = o - c
-        sb = 2 * np.einsum("ij,ij->i", oc, d)
-        sc = np.einsum("ij,ij->i", oc, oc) - rho * rho
-        sd = sb * sb - 4 * dd * sc
-        ts = (-sb - np.sqrt(np.maximum(sd, 0))) / (2 * dd)
-        hit = (sd > 0) & (ts > 0) & (ts < t_best)
-        t_best[hit] = ts[hit]
-        nrm[hit] = oc[hit] + ts[hit, None] * d[hit]
-    nn = np.linalg.norm(nrm, axis=1, keepdims=True)
-    return t_best, nrm / np.maximum(nn, 1e-12)
+    qb = 2.0 * (dp @ aop)
+    qc = aop @ aop - rr
+    disc = qb * qb - 4.0 * qa * qc
+    near = disc > 0  # the ray passes within rho of the axis line
+    if near.any():
+        idx = np.flatnonzero(near)
+        tc = (-qb[idx] - np.sqrt(disc[idx])) / (2.0 * qa[idx])
+        sc = aow + tc * dw[idx]
+        ok = (tc > 0) & (sc >= 0) & (sc <= L)
+        t_best[idx[ok]] = tc[ok]
+        dd = np.einsum("ij,ij->i", d[idx], d[idx])
+        for c in (a, b):  # end caps, only for rays near the axis line (the spheres lie within it)
+            oc = o - c
+            sb = 2.0 * (d[idx] @ oc)
+            sd = sb * sb - 4.0 * dd * (oc @ oc - rr)
+            ts = (-sb - np.sqrt(np.maximum(sd, 0.0))) / (2.0 * dd)
+            hit = (sd > 0) & (ts > 0) & (ts < t_best[idx])
+            t_best[idx[hit]] = ts[hit]
+    nrm = np.zeros((n, 3))
+    hit = np.flatnonzero(np.isfinite(t_best))
+    if len(hit):
+        p = o + t_best[hit, None] * d[hit]
+        s_ax = np.clip((p - a) @ w, 0.0, L)
+        v = p - (a + s_ax[:, None] * w)
+        nrm[hit] = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+    return t_best, nrm
 
 
 class SimCameras:
@@ -275,8 +314,8 @@ class SimCameras:
         wheel: WheelConfig | None = None,
         finger: FingerGeometry | None = None,
         seed: int = 0,
-        clay_segments: int = 36,
-        clay_tolerance: float = 1e-4,
+        clay_segments: int = 32,
+        clay_tolerance: float = 1.5e-4,
         rebuild_tolerance: float = 1e-4,
     ) -> None:
         if not cameras:
@@ -297,6 +336,8 @@ class SimCameras:
         self._scene_key: np.ndarray | None = None
         self._clay_box: np.ndarray | None = None
         self.scene_builds = 0
+        self._layers = None
+        self._layers_for = None
         self.nthreads = 1  # small casts: thread start-up costs more than it saves on 2 cores
         rng = np.random.default_rng(seed)
         npix = max(c.width * c.height for c in self.cameras)
@@ -332,6 +373,43 @@ class SimCameras:
         return scene
 
     # ---- rendering ----------------------------------------------------------------------------
+    def _refresh_layers(self) -> None:
+        """Background + clay per camera (depth, colour, validity, noise sigma, edges), cast once per
+        clay change for all cameras in one call; frames then only add markers and the finger."""
+        import open3d as o3d
+
+        n = len(self._rays)
+        layers = []
+        boxes = [self._rays[i].box(self._clay_box) if self._scene is not None else None for i in range(n)]
+        hits = [None] * n
+        if self._scene is not None:
+            rays = np.concatenate([self._rays[i].rect(self._rays[i].rays32, boxes[i]) for i in range(n)])
+            if len(rays):
+                ans = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
+                th, nr = ans["t_hit"].numpy(), ans["primitive_normals"].numpy()
+                off = 0
+                for i in range(n):
+                    k = (boxes[i][1] - boxes[i][0]) * (boxes[i][3] - boxes[i][2])
+                    hits[i] = (th[off : off + k], nr[off : off + k])
+                    off += k
+        for i in range(n):
+            cr = self._rays[i]
+            depth = cr.bg_depth.copy()
+            color = cr.bg_color.copy()
+            if hits[i] is not None:
+                tt, nn = hits[i]
+                p = cr.box_pixels(boxes[i])
+                closer = np.isfinite(tt) & (tt < depth[p])
+                q = p[closer]
+                depth[q] = tt[closer]
+                _paint(color, q, _LUTS["clay"], _shade(nn[closer], None))
+                valid, sigma, edge = self._fields(cr, depth, [boxes[i]], cr.bg_valid, cr.bg_sigma, cr.bg_edge)
+            else:
+                valid, sigma, edge = cr.bg_valid, cr.bg_sigma, cr.bg_edge
+            marker_ok = depth[cr.marker_px] >= cr.bg_depth[cr.marker_px]  # paint not hidden by clay
+            layers.append((depth, color, valid, sigma, edge, marker_ok))
+        self._layers = layers
+
     def render(
         self,
         clay: ClayState,
@@ -342,50 +420,35 @@ class SimCameras:
         index: int | dict[str, int] = 0,
     ) -> list[CameraFrame]:
         """One frame per requested camera of the cell in this state."""
-        import open3d as o3d
-
         sel = [i for i, c in enumerate(self.cameras) if camera_ids is None or c.camera_id in camera_ids]
         if camera_ids is not None:
             unknown = set(camera_ids) - {self.cameras[i].camera_id for i in sel}
             if unknown:
                 raise ValueError(f"unknown camera ids {sorted(unknown)}")
-        scene = self._clay_scene(clay)
-        depth = {i: self._rays[i].bg_depth.copy() for i in sel}
-        color = {i: self._rays[i].bg_color.copy() for i in sel}
-        # markers
-        for i in sel:
+        builds = self.scene_builds
+        self._clay_scene(clay)
+        if self._layers is None or self.scene_builds != builds or self._layers_for is not self._scene:
+            self._refresh_layers()
+            self._layers_for = self._scene
+        depth = {i: self._layers[i][0].copy() for i in sel}
+        color = {i: self._layers[i][1].copy() for i in sel}
+        for i in sel:  # markers turn with the wheel
             cr = self._rays[i]
-            ids = self.wheel.marker_at_angle(cr.marker_xy, wheel_angle)
-            for m, name in enumerate(self.wheel.config.marker_angles):
-                hit = ids == m
-                if hit.any():
-                    rgb = np.asarray(MARKER_COLORS[name], dtype=float)
-                    color[i][cr.marker_px[hit]] = np.clip(rgb[None] * cr.marker_shade[hit, None], 0, 255).astype(np.uint8)
-        # clay: one cast for all cameras, only rays in the clay's box
+            ok = self._layers[i][5]
+            for m, (name, a0) in enumerate(self.wheel.config.marker_angles.items()):
+                cand = cr.marker_candidates(wheel_angle + a0)
+                cand = cand[ok[cand]]
+                if len(cand) == 0:
+                    continue
+                ids = self.wheel.marker_at_angle(cr.marker_xy[cand], wheel_angle)
+                hit = cand[ids == m]
+                if len(hit):
+                    _paint(color[i], cr.marker_px[hit], _LUTS[name], cr.marker_shade[hit])
         boxes: dict[int, list[tuple[int, int, int, int]]] = {i: [] for i in sel}
-        if scene is not None:
-            for i in sel:
-                boxes[i].append(self._rays[i].box(self._clay_box))
-            px = {i: self._rays[i].box_pixels(boxes[i][-1]) for i in sel}
-            rays = np.concatenate([self._rays[i].rays32[px[i]] for i in sel])
-            if len(rays):
-                ans = scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
-                th = ans["t_hit"].numpy()
-                nr = ans["primitive_normals"].numpy()
-                off = 0
-                for i in sel:
-                    k = len(px[i])
-                    tt, nn = th[off : off + k], nr[off : off + k]
-                    off += k
-                    p = px[i]
-                    closer = np.isfinite(tt) & (tt < depth[i][p])
-                    q = p[closer]
-                    depth[i][q] = tt[closer]
-                    shade = _shade(nn[closer].astype(np.float64), None)
-                    color[i][q] = np.clip(np.asarray(CLAY_COLOR, float)[None] * shade[:, None], 0, 255).astype(np.uint8)
-        # finger: analytic capsule
-        if finger_pose is not None:
-            a, b = self.finger.segment(finger_pose)
+        if finger_pose is not None:  # the finger: an analytic capsule, nearest hit wins
+            w, x, y, z = finger_pose.quat_wxyz
+            a = finger_pose.position
+            b = a + self.finger.length * np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
             rho = self.finger.radius
             corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * rho
             box = np.vstack([a + corners, b + corners])
@@ -395,12 +458,11 @@ class SimCameras:
                 p = cr.box_pixels(boxes[i][-1])
                 if len(p) == 0:
                     continue
-                tt, nn = ray_capsule(cr.origin, cr.dirs[p], a, b, rho)
+                tt, nn = ray_capsule(cr.origin, cr.rect(cr.dirs, boxes[i][-1]), a, b, rho)
                 closer = tt < depth[i][p]
                 q = p[closer]
                 depth[i][q] = tt[closer]
-                shade = _shade(nn[closer], None)
-                color[i][q] = np.clip(np.asarray(FINGER_COLOR, float)[None] * shade[:, None], 0, 255).astype(np.uint8)
+                _paint(color[i], q, _LUTS["finger"], _shade(nn[closer], None))
         frames = []
         for i in sel:
             cam = self.cameras[i]
@@ -420,20 +482,15 @@ class SimCameras:
             )
         return frames
 
-    def _finish_depth(self, i: int, z: np.ndarray, boxes: list[tuple[int, int, int, int]]) -> np.ndarray:
-        """Noise, dropout, range limits and quantisation to uint16 units of ``depth_scale``.
-
-        Only the rectangles where clay or finger were drawn differ from the static background, so
-        validity, sigma and edges are recomputed there and copied from the background elsewhere.
-        """
-        cr = self._rays[i]
+    @staticmethod
+    def _fields(cr, z, boxes, valid0, sigma0, edge0):
+        """Validity, noise sigma and depth edges: the given base, recomputed inside ``boxes``."""
         cam = cr.cam
         H, W = cam.height, cam.width
-        n = H * W
         nz = cam.noise
-        valid = cr.bg_valid.copy()
-        sigma = cr.bg_sigma.copy() if nz.enabled else None
-        edge = cr.bg_edge.copy() if nz.enabled else None
+        valid = valid0.copy()
+        sigma = sigma0.copy()
+        edge = edge0.copy()
         img = z.reshape(H, W)
         vimg = valid.reshape(H, W)
         for v0, v1, u0, u1 in boxes:
@@ -442,22 +499,40 @@ class SimCameras:
             sub = img[v0:v1, u0:u1]
             ok = np.isfinite(sub) & (sub >= cam.min_range) & (sub <= cam.max_range)
             vimg[v0:v1, u0:u1] = ok
-            if nz.enabled:
-                zs = np.where(ok, sub, 0.0)
-                sigma.reshape(H, W)[v0:v1, u0:u1] = nz.sigma(zs)
-                a0, a1, b0, b1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
-                grown = np.where(vimg[a0:a1, b0:b1], img[a0:a1, b0:b1], 0.0)
-                edge.reshape(H, W)[a0:a1, b0:b1] = _edges(grown, nz.edge_jump_m)
+            zs = np.where(ok, sub, 0.0)
+            sigma.reshape(H, W)[v0:v1, u0:u1] = nz.sigma(zs)
+            a0, a1, b0, b1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
+            grown = np.where(vimg[a0:a1, b0:b1], img[a0:a1, b0:b1], 0.0)
+            edge.reshape(H, W)[a0:a1, b0:b1] = _edges(grown, nz.edge_jump_m)
+        return valid, sigma, edge
+
+    def _finish_depth(self, i: int, z: np.ndarray, boxes: list[tuple[int, int, int, int]]) -> np.ndarray:
+        """Noise, dropout, range limits and quantisation to uint16 units of ``depth_scale``.
+
+        Only the finger's rectangle differs from the cached background + clay layer, so validity,
+        sigma and edges are recomputed there and copied from the layer elsewhere.
+        """
+        cr = self._rays[i]
+        cam = cr.cam
+        n = cam.height * cam.width
+        nz = cam.noise
+        _, _, valid0, sigma0, edge0, _ = self._layers[i]
+        valid, sigma, edge = self._fields(cr, z, boxes, valid0, sigma0, edge0)
+        q = np.empty(n, dtype=np.float32)
         if nz.enabled:
             off = int(self._rng.integers(0, len(self._bank_n) - n))
-            zz = z + sigma * self._bank_n[off : off + n]
+            np.multiply(sigma, self._bank_n[off : off + n], out=q)
+            q += z
             off = int(self._rng.integers(0, len(self._bank_u) - n))
             u = self._bank_u[off : off + n]
-            valid &= ~((edge & (u < nz.edge_dropout)) | (u > 1.0 - nz.random_dropout))
+            edge &= u < nz.edge_dropout
+            edge |= u > 1.0 - nz.random_dropout
+            valid &= ~edge
         else:
-            zz = z
-        q = (zz * (1.0 / cam.depth_scale) + 0.5).astype(np.float32)
+            q[:] = z
+        q *= 1.0 / cam.depth_scale
+        q += 0.5
         np.clip(q, 1, 65535, out=q)
         out = q.astype(np.uint16)
         out[~valid] = 0
-        return out.reshape(H, W)
+        return out.reshape(cam.height, cam.width)

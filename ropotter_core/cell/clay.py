@@ -79,7 +79,7 @@ class ClayConfig:
     rim_width: float = float("inf")  # cap (m) on a rising rim's thickness; ~0.01 gives a thumb lip but early slumps
     slump_slenderness: float = 30.0  # lambda: wall height above a slice over its thickness before it buckles
     slump_min_thickness: float = 0.0015  # t_min
-    substep: float = 0.0005  # finger motion per internal sub-step
+    substep: float = 0.001  # finger motion per internal sub-step (scallops between sub-poses: ~20 um)
     cut_margin: float = 2e-6  # the sweep is grown by this much (m) to absorb the extremum search's error
 
     def __post_init__(self) -> None:
@@ -363,6 +363,19 @@ def revolve(chain: np.ndarray, n_around: int, area_correct: bool = False) -> tup
     return V, F
 
 
+def _vertical_sweep(rho: float, p0: np.ndarray, p1: np.ndarray, z: np.ndarray):
+    """``finger_sweep`` for a finger whose axis is vertical: the section is one disc, exactly."""
+    q = np.hypot(p0[:, 0], p0[:, 1])[:, None]  # (P,1)
+    lo = np.minimum(p0[:, 2], p1[:, 2])[:, None]
+    hi = np.maximum(p0[:, 2], p1[:, 2])[:, None]
+    dz = np.maximum(lo - z[None, :], 0.0) + np.maximum(z[None, :] - hi, 0.0)  # to the nearer end centre
+    valid = dz <= rho
+    w = np.sqrt(np.maximum(rho * rho - dz * dz, 0.0))
+    b = np.where(valid, q + w, -np.inf).max(axis=0)
+    a = np.where(valid, np.maximum(q - w, 0.0), np.inf).min(axis=0)
+    return a, b, valid.any(axis=0)
+
+
 def finger_sweep(
     finger: FingerGeometry, p0: np.ndarray, p1: np.ndarray, z: np.ndarray, n_samples: int = 9
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -372,6 +385,9 @@ def finger_sweep(
     (the union over sub-poses; ``a``/``b`` are meaningless where not touched).
     """
     rho = finger.radius
+    d = p1 - p0
+    if np.all(np.abs(d[:, :2]) <= 1e-12 * finger.length):
+        return _vertical_sweep(rho, p0, p1, z)
     P0 = p0[:, None, None, :]  # (P,1,1,3)
     D = (p1 - p0)[:, None, None, :]
     zz = z[None, :, None]
@@ -477,8 +493,8 @@ class ClayModel:
         """Carve the volume the finger sweeps around the axis moving from ``pose_from`` to ``pose_to``."""
         if pose_from is None:
             pose_from = pose_to
-        a0, a1 = finger.segment(pose_from)
-        b0, b1 = finger.segment(pose_to)
+        a0, a1 = _segment(finger, pose_from)
+        b0, b1 = _segment(finger, pose_to)
         for name, pts in (("pose_from", (a0, a1)), ("pose_to", (b0, b1))):
             low = min(pts[0][2], pts[1][2]) - finger.radius
             if low < -1e-9:
@@ -778,6 +794,13 @@ class ClayModel:
             j += 1
         self.collapsed = True
         self.version += 1
+
+
+def _segment(finger: FingerGeometry, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+    """``FingerGeometry.segment`` without building a scipy Rotation (this runs every tick)."""
+    w, x, y, z = pose.quat_wxyz
+    axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+    return pose.position, pose.position + finger.length * axis
 
 
 def _seg_axis_dist(p: np.ndarray, q: np.ndarray) -> float:
