@@ -8,7 +8,7 @@ from test_perception_markers import wheel_cloud
 from ropotter_core.data.schema import CS_SIZE, N_POINTS
 from ropotter_core.eval.chamfer import ucd
 from ropotter_core.geometry.planar import rotate_z
-from ropotter_core.perception import Perception
+from ropotter_core.perception import Perception, PerceptionConfig
 from ropotter_core.perception.revolution import RevolutionConfig, RevolutionMerger
 from ropotter_core.types import CameraFrame, CameraIntrinsics, Pose
 
@@ -232,3 +232,11 @@ def test_revolved_finger_test_and_stale_points_dropped_at_merge():
     rev = next(o for o in outs if o is not None)
     assert not inside_revolved_finger(rev.dense_points, fg, finger, 0.001).any()
     assert any(f.startswith("swept_by_finger:") for f in rev.observation.flags)
+
+
+def test_slow_wheel_gets_complete_revolutions():
+    perc = Perception(PerceptionConfig(expected_rate_hz=0.5))
+    assert perc.merger.config.max_window_s == pytest.approx(6.0)
+    res = feed(perc, 60, rate_hz=0.5)  # 2.4 s, one full turn after 2 s
+    obs = [r.observation for r in res if r.observation is not None]
+    assert len(obs) == 1 and "incomplete_revolution" not in obs[0].flags

@@ -17,7 +17,7 @@ a Pose) are programming errors and raise ValueError.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -88,7 +88,10 @@ class Perception:
     def reset(self) -> None:
         """Forget the reference, the track and the buffer (new clay, new session)."""
         self.tracker = WheelAngleTracker(self.config.expected_rate_hz, accel_noise=self.config.accel_noise)
-        self.merger = RevolutionMerger(self.config.revolution, self.config.finger)
+        rev = self.config.revolution
+        if self.config.expected_rate_hz != 0:  # a slow wheel: wait at least three expected turns
+            rev = replace(rev, max_window_s=max(rev.max_window_s, 3.0 / abs(self.config.expected_rate_hz)))
+        self.merger = RevolutionMerger(rev, self.config.finger)
         self.last_t: float | None = None
         self._camera_t: dict[str, float] = {}
         self.last_observation: Observation | None = None

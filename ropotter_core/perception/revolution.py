@@ -6,7 +6,8 @@ turned by [2 pi k, 2 pi (k + 1)) from A (in either direction of rotation). The f
 revolution k + 1 closes window k: it is merged into one Observation and that frame opens the next
 window. Every frame lands in exactly one observation and the observation rate is exactly the wheel
 rate (3 Hz at 3 rev/s: windows of 8 or 9 frames per camera at 25 Hz, each spanning one turn).
-A window that has not closed after ``max_window_s`` (the wheel stopped or slowed) is emitted anyway,
+A window that has not closed after ``max_window_s`` (the wheel stopped or slowed; ``Perception``
+raises it to three turns at the expected rate for a slow wheel) is emitted anyway,
 flagged ``incomplete_revolution``, so the consumers never starve.
 
 Frames arrive already de-rotated by their angle into the tracker's reference orientation (angle 0)
