@@ -164,6 +164,7 @@ def test_reset_clay_changes_mass_and_refuses_bad_input(svc):
     assert np.isfinite(svc.snapshot().clay.outer_diameter)
 
 
+@pytest.mark.slow  # trains a tiny policy (torch import + training): about a minute on 2 busy cores
 def test_rollout_runs_a_trained_checkpoint_and_refuses_bad_ones(svc, tmp_path, capsys):
     if not svc.available("policy") or svc._perception is None:
         pytest.skip("policy or perception unavailable")
