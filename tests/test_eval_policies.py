@@ -69,7 +69,8 @@ def test_report_with_a_missing_checkpoint_and_resume(setup, tmp_path, capsys):
         assert r["od_mm"] > 0 and r["height_mm"] > 0 and set(r["failures"]) <= {"collapse", "stuck", "safety_stop"}
     assert res["policies"]["reference"]["wide"]["n_demos"] == 3
     assert len(res["policies"]["reference"]["wide"]["bcd_values_mm"]) == 3  # the 3 distinct pairs
-    assert res["commands"][0].startswith("ropotter eval policies --checkpoints") and "--resume" not in res["commands"][0]
+    assert res["commands"][-1].startswith("ropotter eval policies --checkpoints") and "--resume" not in res["commands"][-1]
+    assert sum(c.startswith("ropotter train --data") for c in res["commands"]) == 2
     for f in ("report.md", "readme_snippet.md", "policy_bcd_boxplots.png", "clip_features.png"):
         assert (out / f).stat().st_size > 0
     md = (out / "report.md").read_text()

@@ -81,11 +81,28 @@ def check_checkpoint(path: str | None, method: str) -> tuple[dict | None, str | 
     except (ValueError, RuntimeError, OSError, KeyError) as e:
         return None, f"checkpoint {p}: {e}"
     tc = ck.get("train_config") or {}
+    pc = ck.get("config") or {}
     return {
+        "train_command": train_command(p, ck["encoder"], ck.get("dataset_path"), tc, pc),
         "path": str(p), "encoder": ck["encoder"], "dataset_path": ck.get("dataset_path"),
         "dataset_hash": ck.get("dataset_hash"), "step": ck.get("step"), "task": tc.get("task"),
         "mtime": p.stat().st_mtime,
     }, None
+
+
+def train_command(path: Path, encoder: str, data: str | None, tc: dict, pc: dict) -> str:
+    """The `ropotter train` line that made a checkpoint, from what the checkpoint recorded."""
+    import shlex
+
+    parts = ["ropotter", "train", "--data", str(data), "--encoder", encoder, "--out", str(path.parent)]
+    if tc.get("task"):
+        parts += ["--task", str(tc["task"])]
+    for k in ("steps", "batch_size", "lr", "warmup_steps", "seed"):
+        if tc.get(k) is not None:
+            parts += [f"--{k.replace('_', '-')}", str(tc[k])]
+    if pc.get("down_dims"):
+        parts += ["--down-dims", ",".join(str(d) for d in pc["down_dims"])]
+    return " ".join(shlex.quote(x) for x in parts)
 
 
 @dataclass(frozen=True)
@@ -217,6 +234,8 @@ def cell_metrics(results: list[dict], demos: DemoSet | None, task: str, tol_mm: 
             "clip": r.get("clip"),
         })
     n = len(results)
+    if results and all(r.get("collapsed") is None for r in results):
+        fails["collapse"] = None  # the rollout does not expose the clay's collapse flag: unknown, not 0
     clips = [p["clip"] for p in per if p["clip"] is not None]
     return {
         "n": n, "bcd_mm": _stats(bcd_all), "bcd_values_mm": bcd_all,
@@ -292,7 +311,7 @@ def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
         "sweep": {"jobs": len(jobs), "ran": len(sweep.ran), "reused": len(sweep.reused), "failed": sweep.failed},
         "observability": {
             "collapse": "observed" if any(r.get("collapsed") is not None for rs in by_cell.values() for r in rs)
-            else "not exposed by run_rollout (RolloutReport has no collapsed flag): counted as 0",
+            else "not exposed by run_rollout (RolloutReport has no collapsed flag): shown as n/a",
             "safety_stop": "from the safety layer's notes (e-stop latched / refused)",
             "stuck": f"no chunk planned, or final OD and height within {STUCK_MM} mm of the initial lump",
         },

@@ -150,7 +150,7 @@ def policy_table_md(res: dict) -> str:
             f"| {c['label']} | {c['task']} | {c['mass_g']} | {c['n']} | {_fmt(c['clip']['median'], 3)} "
             f"| {_fmt(b['median'])} ({_fmt(b['q1'])}–{_fmt(b['q3'])}) | {_fmt(c['od_mm']['median'], 1)} ({od:.0f}) "
             f"| {_fmt(c['height_mm']['median'], 1)} ({h:.0f}) | {c['within_tol']}/{c['n']} "
-            f"| {f['collapse']} / {f['stuck']} / {f['safety_stop']} |"
+            f"| {'n/a' if f['collapse'] is None else f['collapse']} / {f['stuck']} / {f['safety_stop']} |"
         )
     return "\n".join(rows)
 

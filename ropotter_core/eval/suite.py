@@ -95,7 +95,8 @@ def findings(res: dict) -> list[str]:
                            f"{', '.join(f'{e:+.1f}' for e in oerr)} mm at {', '.join(f'{x:.0f}' for x in g)} g "
                            f"(height {sh:+.1f} mm and OD {so:+.1f} mm per +100 g: a policy that adapts to the lump keeps "
                            "these near 0).")
-    nf = {k: sum(c["failures"][k] for c in cells) for k in ("collapse", "stuck", "safety_stop")}
+    nf = {k: sum(c["failures"][k] or 0 for c in cells) if all(c["failures"][k] is not None for c in cells) else "n/a"
+          for k in ("collapse", "stuck", "safety_stop")}
     n = sum(c["n"] for c in cells)
     out.append(f"Failures over {n} rollouts: {nf['collapse']} collapse, {nf['stuck']} stuck, {nf['safety_stop']} safety stop.")
     ob = [c for c in cells if any((r.get("over_budget") or 0) > 0 for r in c["rollouts"])]
@@ -113,7 +114,7 @@ def findings(res: dict) -> list[str]:
 
 def run_policies_report(cfg: PolicyEvalConfig, commands: list[str], clip_weights: str | None = None,
                         clip_model: str | None = None, mesh: str = "full", mesh_duration: float = 60.0,
-                        render_cfg=None) -> dict:
+                        render_cfg=None, made_with: tuple[str, ...] = ()) -> dict:
     """Everything `ropotter eval policies` makes; returns the summary printed by the command."""
     from ropotter_core.eval.report import write_report
 
@@ -125,6 +126,8 @@ def run_policies_report(cfg: PolicyEvalConfig, commands: list[str], clip_weights
     mesh_res = None if mesh == "none" else run_mesh_table(mesh_duration, cfg.tasks, cfg.out, cfg.resume, mesh == "quick")
     if mesh_res and "error" in mesh_res:
         res["problems"].append(f"mesh table failed: {mesh_res['error']}")
+    made = [i["train_command"] for i in res["checkpoints"].values() if isinstance(i, dict) and i.get("train_command")]
+    commands = [*made_with, *sorted(set(made)), *commands]
     found = findings(res)
     files = write_report(res, cfg.out, commands, mesh_res, found)
     cells = {f"{c['method']}_{c['task']}_{c['mass_g']}g": {
