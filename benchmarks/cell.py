@@ -31,9 +31,13 @@ def _reference_scene(state, cams, finger, finger_pose):
     scene = o3d.t.geometry.RaycastingScene()
     V, F = state.mesh(n_around=cams.clay_segments, tolerance=cams.clay_tolerance)
     scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
-    wheel = o3d.geometry.TriangleMesh.create_cylinder(radius=cams.wheel.config.radius, height=0.02, resolution=64)
+    wheel = o3d.geometry.TriangleMesh.create_cylinder(
+        radius=cams.wheel.config.radius, height=0.02, resolution=64
+    )
     wheel.translate((0, 0, -0.01))
-    fing = o3d.geometry.TriangleMesh.create_cylinder(radius=finger.radius, height=finger.length, resolution=24)
+    fing = o3d.geometry.TriangleMesh.create_cylinder(
+        radius=finger.radius, height=finger.length, resolution=24
+    )
     fing.translate((0, 0, finger.length / 2))
     fing.transform(finger_pose.matrix())
     for m in (wheel, fing):

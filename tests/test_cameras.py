@@ -28,7 +28,9 @@ def dist_to_profile(points: np.ndarray, chain: np.ndarray) -> np.ndarray:
     q = np.column_stack([np.hypot(points[:, 0], points[:, 1]), points[:, 2]])
     a, b = chain[:-1], chain[1:]
     ab = b - a
-    t = np.clip(((q[:, None, :] - a[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-18)[None], 0, 1)
+    t = np.clip(
+        ((q[:, None, :] - a[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-18)[None], 0, 1
+    )
     closest = a[None] + t[..., None] * ab[None]
     return np.linalg.norm(q[:, None, :] - closest, axis=-1).min(axis=1)
 
@@ -144,7 +146,10 @@ def test_finger_occludes_and_is_drawn_where_it_is(exact_cams, opened_clay):
 @pytest.mark.parametrize("angle", [0.0, 1.1, 2.5])
 def test_markers_appear_in_their_colours_where_they_are(exact_cams, opened_clay, angle):
     wheel = Wheel(WheelConfig())
-    centres = {name: np.array([0.13 * np.cos(angle + a0), 0.13 * np.sin(angle + a0), 0.0]) for name, a0 in wheel.config.marker_angles.items()}
+    centres = {
+        name: np.array([0.13 * np.cos(angle + a0), 0.13 * np.sin(angle + a0), 0.0])
+        for name, a0 in wheel.config.marker_angles.items()
+    }
     top = exact_cams.render(opened_clay, angle, None, t=0.0, camera_ids=["top"])[0]
     pts, cols = top.to_points()
     for name, rgb in MARKER_COLORS.items():
@@ -176,7 +181,9 @@ def test_noise_is_d415_like_and_off_is_exact(opened_clay):
     fn2 = noisy.render(opened_clay, 0.0, None, t=0.0, camera_ids=["top"])[0]
     assert not np.array_equal(fn.depth, fn2.depth)
     again = SimCameras(default_cameras(), WheelConfig(), FINGER, seed=1)
-    np.testing.assert_array_equal(again.render(opened_clay, 0.0, None, t=0.0, camera_ids=["top"])[0].depth, fn.depth)
+    np.testing.assert_array_equal(
+        again.render(opened_clay, 0.0, None, t=0.0, camera_ids=["top"])[0].depth, fn.depth
+    )
 
 
 def test_clay_scene_is_reused_until_the_clay_changes(opened_clay):

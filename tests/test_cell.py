@@ -50,7 +50,13 @@ def test_finger_moves_and_carves(cell):
 
 
 def _snapshot(cell):
-    return cell.t, cell.clay.version, cell.finger_pose, cell.clay_state().profile.copy(), dict(cell._next_frame)
+    return (
+        cell.t,
+        cell.clay.version,
+        cell.finger_pose,
+        cell.clay_state().profile.copy(),
+        dict(cell._next_frame),
+    )
 
 
 def _same(a, b):

@@ -25,7 +25,9 @@ def press_centre(model: ClayModel, z_floor: float = 0.008, open_r: float = 0.0, 
     top = model.state().height + FINGER.radius + 0.005
     z_tip = z_floor + FINGER.radius
     poses = [Pose(np.array([0.0, 0.0, z])) for z in np.linspace(top, z_tip, n)]
-    poses += [Pose(np.array([r, 0.0, z_tip])) for r in np.linspace(0.0, open_r, n // 2)[1:]] if open_r > 0 else []
+    poses += (
+        [Pose(np.array([r, 0.0, z_tip])) for r in np.linspace(0.0, open_r, n // 2)[1:]] if open_r > 0 else []
+    )
     run_path(model, poses)
     return poses
 
@@ -60,7 +62,10 @@ def test_lump_matches_mass_and_density():
     assert not s.collapsed
 
 
-@pytest.mark.parametrize("kw", [{"mass_kg": 0.0}, {"mass_kg": -0.1}, {"mass_kg": float("nan")}, {"density_kg_m3": 0}, {"shape": "cube"}])
+@pytest.mark.parametrize(
+    "kw",
+    [{"mass_kg": 0.0}, {"mass_kg": -0.1}, {"mass_kg": float("nan")}, {"density_kg_m3": 0}, {"shape": "cube"}],
+)
 def test_bad_config_is_rejected(kw):
     with pytest.raises(ValueError):
         ClayConfig(**kw)
@@ -249,7 +254,13 @@ def test_same_seed_same_result():
     assert a.shape != c.shape or not np.array_equal(a, c)
 
 
-@pytest.mark.parametrize("task,od_range,h_range", [("wide", (0.08, 0.125), (0.045, 0.095)), ("tall", (0.06, 0.09), (0.05, 0.09))])
+@pytest.mark.parametrize(
+    "task,od_range,h_range",
+    [
+        ("wide", (0.08, 0.125), (0.045, 0.095)),
+        pytest.param("tall", (0.06, 0.09), (0.05, 0.09), marks=pytest.mark.slow),
+    ],
+)
 def test_scripted_bowl_is_roughly_a_bowl(task, od_range, h_range):
     cfg = ClayConfig(mass_kg=0.3)
     m = ClayModel(cfg, 0.15)

@@ -90,7 +90,9 @@ class CameraConfig:
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"camera {self.camera_id!r} {name} must be positive, got {v}")
         if self.max_range / self.depth_scale > 65535:
-            raise ValueError(f"camera {self.camera_id!r} max_range does not fit uint16 at depth_scale {self.depth_scale}")
+            raise ValueError(
+                f"camera {self.camera_id!r} max_range does not fit uint16 at depth_scale {self.depth_scale}"
+            )
 
     def intrinsics(self) -> CameraIntrinsics:
         f = (self.width / 2) / np.tan(np.radians(self.hfov_deg) / 2)
@@ -115,7 +117,9 @@ class CameraConfig:
         return cls(camera_id=camera_id, T_W_C=T, **kw)
 
 
-def default_cameras(noise: DepthNoise | None = None, width: int = 320, height: int = 240) -> list[CameraConfig]:
+def default_cameras(
+    noise: DepthNoise | None = None, width: int = 320, height: int = 240
+) -> list[CameraConfig]:
     """Top (above, tilted to see the rim markers) and side (level with the clay), both on the +x/+y side.
 
     The arm reaches in from -x, so neither camera looks through it.
@@ -136,7 +140,9 @@ class _CameraRays:
         self.K = cam.intrinsics()
         H, W = cam.height, cam.width
         v, u = np.mgrid[0:H, 0:W]
-        dc = np.stack([(u - self.K.cx) / self.K.fx, (v - self.K.cy) / self.K.fy, np.ones_like(u, dtype=float)], -1)
+        dc = np.stack(
+            [(u - self.K.cx) / self.K.fx, (v - self.K.cy) / self.K.fy, np.ones_like(u, dtype=float)], -1
+        )
         R = cam.T_W_C[:3, :3]
         self.origin = cam.T_W_C[:3, 3].copy()
         self.dirs = (dc.reshape(-1, 3) @ R.T).astype(np.float64)  # (HW, 3)
@@ -169,7 +175,13 @@ class _CameraRays:
             normal[band] = np.column_stack([pb[band, 0], pb[band, 1], np.zeros(band.sum())]) / wheel.radius
             tp = (BACKGROUND_DEPTH_Z - o[2]) / d[:, 2]
             pp = o + tp[:, None] * d
-            pan = (tp > 0) & (tp < depth) & ~top & ~band & (pp[:, 0] ** 2 + pp[:, 1] ** 2 <= BACKGROUND_RADIUS**2)
+            pan = (
+                (tp > 0)
+                & (tp < depth)
+                & ~top
+                & ~band
+                & (pp[:, 0] ** 2 + pp[:, 1] ** 2 <= BACKGROUND_RADIUS**2)
+            )
             depth[pan], normal[pan], kind[pan] = tp[pan], (0, 0, 1), 3
         color = np.zeros((n, 3))
         color[kind == 1] = WHEEL_COLOR
@@ -249,7 +261,9 @@ def _lut(rgb) -> np.ndarray:
     return np.clip(np.outer(np.arange(256) / 255.0, np.asarray(rgb, float)), 0, 255).astype(np.uint8)
 
 
-_LUTS = {name: _lut(rgb) for name, rgb in {"clay": CLAY_COLOR, "finger": FINGER_COLOR, **MARKER_COLORS}.items()}
+_LUTS = {
+    name: _lut(rgb) for name, rgb in {"clay": CLAY_COLOR, "finger": FINGER_COLOR, **MARKER_COLORS}.items()
+}
 
 
 def _paint(color: np.ndarray, px: np.ndarray, lut: np.ndarray, shade: np.ndarray) -> None:
@@ -262,7 +276,9 @@ def _shade(normal: np.ndarray, d: np.ndarray) -> np.ndarray:
     return 0.35 + 0.65 * lam
 
 
-def ray_capsule(o: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
+def ray_capsule(
+    o: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray, rho: float
+) -> tuple[np.ndarray, np.ndarray]:
     """First hit parameter t (inf for a miss) and unit normals of rays o + t d (one origin) against a capsule."""
     o = np.asarray(o, dtype=float).reshape(3)
     L = float(np.linalg.norm(b - a))
@@ -352,7 +368,11 @@ class SimCameras:
 
         prof = clay.profile
         old = self._scene_key
-        if old is not None and old.shape == prof.shape and float(np.abs(old - prof).max(initial=0.0)) <= self.rebuild_tolerance:
+        if (
+            old is not None
+            and old.shape == prof.shape
+            and float(np.abs(old - prof).max(initial=0.0)) <= self.rebuild_tolerance
+        ):
             return self._scene
         self._scene_key = prof.copy()
         if len(clay.profile) == 0:
@@ -360,16 +380,16 @@ class SimCameras:
             return None
         V, F = clay.mesh(n_around=self.clay_segments, tolerance=self.clay_tolerance)
         scene = o3d.t.geometry.RaycastingScene(nthreads=2)
-        scene.add_triangles(
-            o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32))
-        )
+        scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
         self._scene = scene
         self.scene_builds += 1
         R = float(clay.profile[:, 1].max()) * 1.01 + 1e-4
         H = clay.height + 1e-4
         phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
         ring = np.column_stack([R * np.cos(phi), R * np.sin(phi)])
-        self._clay_box = np.vstack([np.column_stack([ring, np.zeros(24)]), np.column_stack([ring, np.full(24, H)])])
+        self._clay_box = np.vstack(
+            [np.column_stack([ring, np.zeros(24)]), np.column_stack([ring, np.full(24, H)])]
+        )
         return scene
 
     # ---- rendering ----------------------------------------------------------------------------
@@ -448,7 +468,9 @@ class SimCameras:
         if finger_pose is not None:  # the finger: an analytic capsule, nearest hit wins
             w, x, y, z = finger_pose.quat_wxyz
             a = finger_pose.position
-            b = a + self.finger.length * np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+            b = a + self.finger.length * np.array(
+                [2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)]
+            )
             rho = self.finger.radius
             corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * rho
             box = np.vstack([a + corners, b + corners])

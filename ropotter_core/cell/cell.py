@@ -83,7 +83,9 @@ class Cell:
         a, b = self.config.finger.segment(pose)
         low = min(a[2], b[2]) - self.config.finger.radius
         if low < -1e-9:
-            raise ValueError(f"finger_pose puts the finger below the wheel surface (lowest point z = {low:.4f} m)")
+            raise ValueError(
+                f"finger_pose puts the finger below the wheel surface (lowest point z = {low:.4f} m)"
+            )
 
     def step(self, dt: float, finger_pose: Pose | None = None) -> CellTick:
         """Advance by dt seconds; ``finger_pose`` None keeps the finger where it is (or away if parked)."""

@@ -76,7 +76,9 @@ class ClayConfig:
     max_height: float = 0.16  # tallest clay the model holds
     lift_max: float = 0.9  # phi_max: fraction of displaced clay that rises at a vanishing wall
     lift_thickness: float = 0.008  # t_ref: wall thickness at which phi = phi_max / 2
-    rim_width: float = float("inf")  # cap (m) on a rising rim's thickness; ~0.01 gives a thumb lip but early slumps
+    rim_width: float = float(
+        "inf"
+    )  # cap (m) on a rising rim's thickness; ~0.01 gives a thumb lip but early slumps
     slump_slenderness: float = 30.0  # lambda: wall height above a slice over its thickness before it buckles
     slump_min_thickness: float = 0.0015  # t_min
     substep: float = 0.001  # finger motion per internal sub-step (scallops between sub-poses: ~20 um)
@@ -438,7 +440,9 @@ class ClayModel:
             raise ValueError(f"wheel_radius must be positive, got {wheel_radius}")
         c = self.config
         if c.lump_radius * (1 + 4 * c.roughness / c.lump_radius) >= wheel_radius:
-            raise ValueError(f"clay lump_radius {c.lump_radius} m does not fit the wheel (radius {wheel_radius} m)")
+            raise ValueError(
+                f"clay lump_radius {c.lump_radius} m does not fit the wheel (radius {wheel_radius} m)"
+            )
         self.wheel_radius = float(wheel_radius)
         self.seed = int(seed)
         self.dz = c.dz
@@ -498,7 +502,9 @@ class ClayModel:
         for name, pts in (("pose_from", (a0, a1)), ("pose_to", (b0, b1))):
             low = min(pts[0][2], pts[1][2]) - finger.radius
             if low < -1e-9:
-                raise ValueError(f"finger {name} puts the finger below the wheel surface (lowest point z = {low:.4f} m)")
+                raise ValueError(
+                    f"finger {name} puts the finger below the wheel surface (lowest point z = {low:.4f} m)"
+                )
         c = self.config
         n_used = self.n_used()
         top_z = n_used * self.dz

@@ -41,7 +41,9 @@ class WheelConfig:
         if not (np.isfinite(self.marker_size) and self.marker_size > 0):
             raise ValueError(f"wheel marker_size must be positive, got {self.marker_size}")
         if not (0 < self.marker_radius and self.marker_radius + self.marker_size / 2 <= self.radius):
-            raise ValueError(f"wheel marker_radius {self.marker_radius} puts markers off the wheel (radius {self.radius})")
+            raise ValueError(
+                f"wheel marker_radius {self.marker_radius} puts markers off the wheel (radius {self.radius})"
+            )
         unknown = set(self.marker_angles) - set(MARKER_COLORS)
         if unknown:
             raise ValueError(f"wheel marker_angles has markers without a colour: {sorted(unknown)}")
