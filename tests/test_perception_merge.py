@@ -240,3 +240,19 @@ def test_slow_wheel_gets_complete_revolutions():
     res = feed(perc, 60, rate_hz=0.5)  # 2.4 s, one full turn after 2 s
     obs = [r.observation for r in res if r.observation is not None]
     assert len(obs) == 1 and "incomplete_revolution" not in obs[0].flags
+
+
+def test_window_opened_by_a_timeout_is_not_a_complete_turn_and_tiny_windows_are_reported():
+    m = RevolutionMerger(RevolutionConfig(max_window_s=0.5))
+    rng = np.random.default_rng(14)
+    pts, _ = wheel_cloud(0.0, rng)
+    clay = pts[pts[:, 2] > 0.003]
+    # slow turn: 0.3 rad per frame; times out at 0.5 s (angle 3.6), then the boundary at 2 pi
+    outs = [m.add(clay, 0.3 * i, 0.04 * i) for i in range(25)]
+    got = [o for o in outs if o is not None]
+    assert [("incomplete_revolution" in o.observation.flags) for o in got] == [True, True]
+    # a window of a few points closes without an observation, and is counted
+    m2 = RevolutionMerger()
+    for i in range(9):
+        assert m2.add(np.zeros((2, 3)) + 0.01, 0.8 * i, 0.04 * i) is None
+    assert m2.n_discarded == 1

@@ -233,7 +233,11 @@ class Perception:
             return FrameResult(
                 float(t), camera_id, index, None, (), detections, n_returns, clay, False, est.flags
             )
+        discarded = self.merger.n_discarded
         rev = self.merger.add(rotate_z(clay, -est.angle), est.angle, float(t), camera_id, finger_pose)
+        flags = est.flags
+        if self.merger.n_discarded > discarded:
+            flags = (*flags, "revolution_too_few_points")
         if rev is not None:
             self.last_observation = rev.observation
         return FrameResult(
@@ -246,6 +250,6 @@ class Perception:
             n_returns,
             clay,
             True,
-            est.flags,
+            flags,
             rev,
         )

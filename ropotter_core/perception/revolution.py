@@ -92,6 +92,7 @@ class RevolutionMerger:
         self._reset_window()
         self._anchor: float | None = None
         self.n_emitted = 0
+        self.n_discarded = 0  # windows with too few points to be an observation
 
     def _reset_window(self) -> None:
         self._parts: list[VoxelSums] = []
@@ -144,7 +145,12 @@ class RevolutionMerger:
             turned = k > self._k  # a frame a hair behind the boundary (other camera, same instant) stays
             timed_out = t - self._t0 >= self.config.max_window_s
             if turned or timed_out:
-                out = self._emit(complete=turned)
+                # complete: the window saw (nearly) a whole turn; one opened by a timeout mid-turn
+                # closes at the next boundary having seen only part of one
+                complete = turned and abs(angle - self._a0) >= 0.75 * TWO_PI
+                out = self._emit(complete=complete)
+                if out is None:
+                    self.n_discarded += 1
                 self._reset_window()
         if self._a0 is None:
             self._a0, self._t0, self._k = float(angle), float(t), k
