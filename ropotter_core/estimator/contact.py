@@ -75,21 +75,28 @@ def push_out(
     (bisection on the signed distance).
     """
     v = np.asarray(vertices, dtype=float)
-    sd, n = trace.closest(v)
-    inside = sd < 0.0
-    if movable is not None:
-        inside &= movable
     out = v.copy()
-    if not inside.any():
+    inside = np.zeros(len(v), dtype=bool)
+    lo = trace.axis_rz.min(axis=0) - trace.radius
+    hi = trace.axis_rz.max(axis=0) + trace.radius
+    near = np.flatnonzero((np.abs(v[:, 0]) <= hi[0]) & (v[:, 1] >= lo[1]) & (v[:, 1] <= hi[1]))
+    if movable is not None:
+        near = near[movable[near]]
+    if near.size == 0:
         return out, inside
-    idx = np.flatnonzero(inside)
-    cand = v[idx] + (margin - sd[idx])[:, None] * n[idx]
+    sd, n = trace.closest(v[near])
+    hit = sd < 0.0
+    idx, sd, n = near[hit], sd[hit], n[hit]
+    inside[idx] = True
+    if idx.size == 0:
+        return out, inside
+    cand = v[idx] + (margin - sd)[:, None] * n
     sd_after, _ = trace.closest(cand)
     crossed = np.sign(cand[:, 0]) * np.sign(v[idx, 0]) < 0  # slid over the axis into the other half
     stuck = (sd_after < 0.0) | crossed
     if stuck.any():
         k = idx[stuck]
-        up = np.where(n[k, 1] >= 0.0, 1.0, -1.0)
+        up = np.where(n[stuck, 1] >= 0.0, 1.0, -1.0)
         lo = np.zeros(len(k))
         hi = np.full(len(k), 2.0 * trace.radius + float(np.ptp(trace.axis_rz[:, 1])) + margin)
         for _ in range(30):
