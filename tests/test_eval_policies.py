@@ -120,3 +120,16 @@ def test_failures_are_classified_from_the_rollout():
     assert classify_failures(base | {"chunks": 0}) == ["stuck"]
     assert classify_failures(base | {"outer_diameter_mm": 70.5, "height_mm": 44.5}) == ["stuck"]
     assert classify_failures(base | {"safety_notes": {"e-stop latched: operator e-stop": 4}}) == ["safety_stop"]
+
+
+@pytest.mark.slow
+def test_mesh_table_rows_go_into_the_report(tmp_path):
+    from ropotter_core.eval.report import mesh_table_md
+    from ropotter_core.eval.suite import run_mesh_table
+
+    res = run_mesh_table(20.0, ("wide",), tmp_path, resume=False, quick=True)
+    assert set(res["table"]) == {"Reference CS [Observed]", "Mesh w/o Contact", "Mesh w/o ARAP", "Mesh [Proposed]"}
+    md = mesh_table_md(res)
+    assert md.count("\n") == 5 and "Mesh [Proposed]" in md
+    again = run_mesh_table(20.0, ("wide",), tmp_path, resume=True, quick=True)  # cached for --resume
+    assert again["table"] == json.loads(json.dumps(res["table"]))
