@@ -181,5 +181,5 @@ def test_sigkill_mid_episode_loses_at_most_a_second(tmp_path):
     t = st.read_ticks(2, ["t"])["t"]
     assert np.allclose(t, 20.0 + np.arange(n) / 25)
     frames = st.read_frames(2, "top", ["index", "depth"])
-    assert len(frames["index"]) >= n - 1 and np.array_equal(frames["index"], np.arange(len(frames["index"])))
+    assert len(frames["index"]) >= last + 1 - 25 and np.array_equal(frames["index"], np.arange(len(frames["index"])))
     assert st.read_ticks(0, ["t"])["t"].shape == (40,) and st.read_frames(0, "top", ["t"])["t"].shape == (40,)

@@ -6,15 +6,17 @@ observations (about 3 Hz: 1,024 points, cross-section, mesh vertices) go to ``ob
 into the tick rows the policy reads; raw camera frames (each camera at its rate) go to the episode's
 frames group, or nowhere with ``frames=False``.
 
-Rows are buffered in memory and flushed to ``staging/`` at least every ``flush_s`` seconds, by the
-loop's clock or by the wall clock, whichever comes first: a killed process loses at most the last
-second (``store`` recovers the rest when the store is next opened for writing). ``stop`` measures
+Rows are buffered in memory and flushed to ``staging/`` every ``flush_s`` (0.5 s) by the loop's
+clock or by the wall clock, whichever comes first; frames are compressed by a writer thread at most
+one flush behind: a killed process loses at most the last second (``store`` recovers the rest when the store is next opened for writing). ``stop`` measures
 the control rate from the tick timestamps and flags an episode that fell below 90 % of nominal
 (``low_rate``), with the overrun count, so a take can be retaken (ALOHA) or filtered.
 """
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from ropotter_core.data import schema
-from ropotter_core.data.store import EpisodeStore, StagingEpisode, pose7
+from ropotter_core.data.store import FRAME_CHUNK, OBS_DERIVED, EpisodeStore, StagingEpisode, pose7
 from ropotter_core.policy.rotation6d import pose_to_vec9
 from ropotter_core.types import CameraFrame, Observation, Pose
 
@@ -73,7 +75,7 @@ class Recorder:
         path: str | Path,
         frames: bool = True,
         force: bool = False,
-        flush_s: float = 1.0,
+        flush_s: float = 0.5,
         rate_hz: float = schema.CONTROL_HZ,
         operator: str = "",
     ) -> None:
@@ -131,11 +133,13 @@ class Recorder:
         }
         self._stage = self.store.begin(self._meta)
         self._reset_buffers()
+        self._writer = _FrameWriter(self._stage)
 
     def _reset_buffers(self) -> None:
-        self._rows: dict[str, list] = {k: [] for k in schema.ALL_TICK_KEYS}
+        self._rows: dict[str, list] = {k: [] for k in schema.ALL_TICK_KEYS if k not in OBS_DERIVED}
         self._obs_rows: dict[str, list] = {k: [] for k in schema.OBS_KEYS}
-        self._frame_rows: dict[str, dict[str, list]] = {}
+        self._frame_rows: dict[str, dict[str, list]] = {}  # images, handed to the writer in chunks
+        self._frame_small: dict[str, dict[str, list]] = {}  # per-frame fields, staged with the ticks
         self._frame_attrs: dict[str, dict[str, Any]] = {}
         self._n_ticks = 0
         self._n_obs = 0
@@ -145,7 +149,6 @@ class Recorder:
         self._t_last: float | None = None
         self._last_flush_t: float | None = None
         self._last_flush_wall = time.monotonic()
-        self._last_obs: dict[str, np.ndarray] | None = None
         self._last_action: np.ndarray | None = None
         self._last_action_pose: np.ndarray | None = None
         self._mesh_truncated = 0
@@ -184,7 +187,6 @@ class Recorder:
         fresh = observation is not None
         if fresh:
             self._add_obs(observation)
-        lo = self._last_obs
         r["t"].append(t)
         r["t_scheduled"].append(t if t_scheduled is None else t_scheduled)
         r["state"].append(state9)
@@ -199,11 +201,7 @@ class Recorder:
         r["wheel_angle"].append(np.nan if wheel_angle is None else wheel_angle)
         r["wheel_angle_valid"].append(wheel_angle is not None)
         r["obs_fresh"].append(fresh)
-        r["obs_row"].append(self._n_obs - 1)
-        for k, ok in (("point_cloud", "points"), ("cross_section", "cross_section"),
-                      ("cross_section_mask", "cross_section_mask"), ("mesh_vertices", "mesh_vertices"),
-                      ("mesh_mask", "mesh_mask")):
-            r[k].append(lo[ok] if lo is not None else _EMPTY_OBS[ok])
+        r["obs_row"].append(self._n_obs - 1)  # the observation fields are expanded from it at commit
         gt = (np.nan, np.nan) if ground_truth is None else ground_truth
         r["gt_outer_diameter"].append(gt[0])
         r["gt_height"].append(gt[1])
@@ -211,6 +209,8 @@ class Recorder:
         if self.frames:
             for fr, pose in frames:
                 self._add_frame(fr, pose)
+                if len(self._frame_rows[fr.camera_id]["depth"]) >= FRAME_CHUNK:
+                    self._put_frames(fr.camera_id)
         self._n_ticks += 1
         if self._last_flush_t is None:
             self._last_flush_t = t
@@ -244,50 +244,58 @@ class Recorder:
         o["coverage"].append(obs.coverage)
         o["n_raw_points"].append(obs.n_raw_points)
         o["flags"].append(obs_flags_bits(flags))
-        self._last_obs = {"points": cloud, "cross_section": cs, "cross_section_mask": cs_mask,
-                          "mesh_vertices": mesh, "mesh_mask": mesh_mask}
         self._n_obs += 1
 
     def _add_frame(self, fr: CameraFrame, pose: Pose | None) -> None:
         cid = fr.camera_id
         if cid not in self._frame_rows:
-            self._frame_rows[cid] = {k: [] for k in schema.FRAME_KEYS}
+            self._frame_rows[cid] = {"depth": [], "color": []}
+            self._frame_small[cid] = {k: [] for k in schema.FRAME_KEYS if k not in ("depth", "color")}
             K = fr.intrinsics
             self._frame_attrs[cid] = {"camera_id": cid, "depth_scale": float(fr.depth_scale),
                                       "intrinsics": {"width": K.width, "height": K.height, "fx": K.fx,
                                                      "fy": K.fy, "cx": K.cx, "cy": K.cy}}
-        b = self._frame_rows[cid]
+        b = self._frame_small[cid]
         b["t"].append(fr.t)
         b["index"].append(fr.index)
         b["tick"].append(self._n_ticks)
         b["seq"].append(self._n_frames)
         b["T_W_C"].append(np.asarray(fr.T_W_C, dtype=np.float64))
         b["finger_pose"].append(pose7(pose))
-        b["depth"].append(np.asarray(fr.depth, dtype=np.uint16))
-        b["color"].append(np.asarray(fr.color, dtype=np.uint8))
+        img = self._frame_rows[cid]
+        img["depth"].append(np.asarray(fr.depth, dtype=np.uint16))
+        img["color"].append(np.asarray(fr.color, dtype=np.uint8))
         self._n_frames += 1
 
     def flush(self) -> None:
-        """Write the buffered rows to staging (called at least every ``flush_s``)."""
+        """Stage the buffered rows (called at least every ``flush_s``). Ticks and observations are
+        written here (one small block file); frames are handed to the writer thread, which compresses
+        them off the control thread and is never more than one flush behind."""
         if self._stage is None:
             return
-        for cid, b in self._frame_rows.items():
-            if b["t"]:
-                self._stage.append_frames(cid, {k: np.stack(v) for k, v in b.items()}, self._frame_attrs[cid])
+        for cid in self._frame_rows:
+            self._put_frames(cid)
+        if self._rows["t"]:
+            obs = {k: np.stack(v) if np.ndim(v[0]) else np.asarray(v) for k, v in self._obs_rows.items()} \
+                if self._obs_rows["t"] else {}
+            small = {cid: {k: np.stack(v) if np.ndim(v[0]) else np.asarray(v) for k, v in b.items()}
+                     for cid, b in self._frame_small.items() if b["t"]}
+            self._stage.append_block({k: np.stack(v) if np.ndim(v[0]) else np.asarray(v)
+                                      for k, v in self._rows.items()}, obs, small)
+            for v in (*self._rows.values(), *self._obs_rows.values()):
+                v.clear()
+            for b in self._frame_small.values():
                 for v in b.values():
                     v.clear()
-        if self._obs_rows["t"]:
-            self._stage.append("obs", {k: np.stack(v) if np.ndim(v[0]) else np.asarray(v)
-                                       for k, v in self._obs_rows.items()})
-            for v in self._obs_rows.values():
-                v.clear()
-        if self._rows["t"]:
-            self._stage.append("data", {k: np.stack(v) if np.ndim(v[0]) else np.asarray(v)
-                                        for k, v in self._rows.items()})
-            for v in self._rows.values():
-                v.clear()
         self._last_flush_t = self._t_last
         self._last_flush_wall = time.monotonic()
+
+    def _put_frames(self, cid: str) -> None:
+        b = self._frame_rows[cid]
+        if b["depth"]:
+            self._writer.put(cid, {k: np.stack(v) for k, v in b.items()}, self._frame_attrs[cid])
+            for v in b.values():
+                v.clear()
 
     # ------------------------------------------------------------------ ending a take
     def stop(self, label: str = "unknown", flags: tuple[str, ...] = (), **final: Any) -> EpisodeInfo:
@@ -297,6 +305,7 @@ class Recorder:
         if label not in schema.LABELS:
             raise ValueError(f"label must be one of {schema.LABELS}, got {label!r}")
         self.flush()
+        self._writer.close()
         n = self._n_ticks
         dur = (self._t_last - self._t_first) if n > 1 else 0.0
         rate = (n - 1) / dur if dur > 0 else 0.0
@@ -318,6 +327,7 @@ class Recorder:
         if self._stage is None:
             raise ValueError("not recording: nothing to discard")
         stage, self._stage = self._stage, None
+        self._writer.close()
         stage.discard()
         self._reset_buffers()
 
@@ -328,6 +338,49 @@ class Recorder:
         """Flush an open take (not commit it): the next open for writing recovers it as interrupted."""
         if self._stage is not None:
             self.flush()
+            self._writer.close()
+
+
+class _FrameWriter:
+    """One thread that compresses and appends frame blocks to staging, in order.
+
+    Blosc releases the GIL while it compresses, so on two cores this work overlaps the control loop.
+    An error is kept and raised by ``close`` (nothing is dropped silently)."""
+
+    def __init__(self, stage: StagingEpisode) -> None:
+        self.stage = stage
+        self.q: queue.Queue = queue.Queue()
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="ropotter-frame-writer", daemon=True)
+        self.thread.start()
+
+    def put(self, camera: str, block: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
+        """Queue a block; waits while more than one flush is still in flight, so frames are never more
+        than one flush period behind the ticks (what a crash can lose stays bounded)."""
+        if self.error is not None:
+            raise RuntimeError(f"frame writer failed: {self.error}") from self.error
+        while self.q.unfinished_tasks > 2 and self.thread.is_alive():
+            time.sleep(0.001)
+        self.q.put((camera, block, attrs))
+
+    def _run(self) -> None:
+        while True:
+            item = self.q.get()
+            try:
+                if item is None:
+                    return
+                self.stage.append_frames(*item)
+            except BaseException as e:  # noqa: BLE001 - reported by close()
+                self.error = e
+            finally:
+                self.q.task_done()
+
+    def close(self) -> None:
+        if self.thread.is_alive():
+            self.q.put(None)
+            self.thread.join()
+        if self.error is not None:
+            raise RuntimeError(f"frame writer failed: {self.error}") from self.error
 
 
 _EMPTY_OBS = {
