@@ -291,6 +291,7 @@ class WheelAngleTracker:
         K = P[:, 0] / (P[0, 0] + R)
         x = x + K * (z - x[0])
         P = P - np.outer(K, P[0, :])
+        P = 0.5 * (P + P.T)  # keep it symmetric against round-off over long sessions
         self.angle, self.rate, self.t, self._P = float(x[0]), float(x[1]), t, P
         for k, d in dets.items():  # references for markers seen for the first time or upgraded
             if k not in self.references or k in upgrade:
