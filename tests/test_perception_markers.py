@@ -164,3 +164,21 @@ def test_config_rejects_bad_values():
         MarkerConfig(chroma_tol=0.0)
     with pytest.raises(ValueError, match="accel_noise"):
         WheelAngleTracker(accel_noise=0.0)
+
+
+def test_outlier_measurement_is_refused_then_tracking_continues():
+    tr = WheelAngleTracker(expected_rate_hz=1.0)
+
+    def det(a, n=150):
+        return {"green": MarkerDetection("green", 0.13 * np.array([np.cos(a), np.sin(a)]), 0.0, n)}
+
+    w = 2 * np.pi * 1.0
+    for i in range(10):
+        tr.update(det(w * i * 0.04), i * 0.04)
+    bad = tr.update(det(w * 0.4 + np.radians(30)), 0.4)
+    assert bad.angle is None and "angle_outlier" in bad.flags
+    good = tr.update(det(w * 0.44), 0.44)
+    assert good.angle == pytest.approx(w * 0.44, abs=np.radians(0.1))
+    # a persistent jump (the markers really are elsewhere) is re-acquired on the third frame
+    outs = [tr.update(det(w * (0.48 + 0.04 * j) + 1.0), 0.48 + 0.04 * j) for j in range(3)]
+    assert [o.angle is None for o in outs] == [True, True, False] and "reacquired" in outs[2].flags
