@@ -51,6 +51,7 @@ def fr3_urdf_path() -> Path:
 
 
 _ARM_CACHE: dict[int, Any] = {}
+GRIPPER_LINKS = ("fr3_hand", "fr3_leftfinger", "fr3_rightfinger")
 
 
 def light_fr3_urdf(max_faces_per_mesh_ratio: int = 12) -> Any:
@@ -69,6 +70,11 @@ def light_fr3_urdf(max_faces_per_mesh_ratio: int = 12) -> Any:
     p = fr3_urdf_path()
     urdf = yourdfpy.URDF.load(str(p), mesh_dir=str(p.parent))
     geo = urdf.scene.geometry
+    parents = urdf.scene.graph.transforms.parents
+    for name in list(geo):
+        # RoPotter's rigid finger replaces the gripper: drawing the hand would hide the finger
+        if parents.get(name) in GRIPPER_LINKS:
+            del geo[name]
     for name, g in list(geo.items()):
         target = max(150, len(g.faces) // key)
         if len(g.faces) <= target:

@@ -69,13 +69,20 @@ def test_page_loads_3d_canvas_renders_viser_estop(console, pw, tmp_path):
         canvas.wait_for(state="visible", timeout=120_000)
         # the viser GUI built by the console is in the frame
         frame.get_by_role("button", name="E-STOP", exact=True).wait_for(timeout=120_000)
-        page.wait_for_timeout(1500)  # let WebGL draw a few frames
+        svc = console["service"]
+        if svc._perception is not None:  # the picture for the README shows the clay: wait for a cloud
+            wait_until(lambda: svc.scene().points is not None, what="a merged observation")
+        page.wait_for_timeout(2500)  # let viser push it and WebGL draw a few frames
+        close = frame.locator(".mantine-Notification-closeButton")  # viser's "software WebGL" toast
+        if close.count():
+            close.first.click()
         box = page.locator("#viser").bounding_box()
         shot = page.screenshot(clip=box, timeout=60_000)
         std, colours = _image_stats(shot)
         assert std > 5 and colours > 20, f"3D canvas looks blank (std {std:.1f}, {colours} colours)"
         DOCS.mkdir(exist_ok=True)
         page.screenshot(path=str(DOCS / "console.png"))
+        (DOCS / "console_3d.png").write_bytes(shot)
         # unavailable pieces are shown as such on the page, never faked
         unavailable = [c for c in console["service"].component_list() if not c.available]
         text = page.locator("#unavailable").inner_text()
@@ -83,7 +90,6 @@ def test_page_loads_3d_canvas_renders_viser_estop(console, pw, tmp_path):
             assert f"{c.name} unavailable" in text
         # the viser GUI's e-stop runs its Python callback in the same service (one 3D page for both checks:
         # software WebGL on 2 shared cores is the slow part of these tests)
-        svc = console["service"]
         frame.get_by_role("button", name="E-STOP", exact=True).click(timeout=120_000)
         wait_until(lambda: svc.estopped, 120, what="e-stop latched by the viser button")
         assert svc.state_dict()["estop_reason"] == "viser e-stop"
