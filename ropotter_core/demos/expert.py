@@ -28,6 +28,9 @@ from ropotter_core.types import FingerGeometry, Observation, Pose, PoseTarget
 
 # per task: minimum wall (m), floor planning wall (m), inside-pass step scale
 _TASK_PARAMS = {"wide": (0.0045, 0.00325), "tall": (0.0055, 0.0085)}
+# opening radius correction per kg of clay away from the reference mass (m / kg), fitted on the cell
+_OPEN_MASS_SLOPE = {"wide": 0.054, "tall": 0.0}
+_OPEN_MASS_REF = {"wide": 0.324, "tall": 0.30}
 
 
 @dataclass(frozen=True)
@@ -64,7 +67,7 @@ class ExpertConfig:
     task: str = "wide"
     mass_kg: float = 0.30  # the operator weighs the lump: used to plan the floor, not as feedback
     density_kg_m3: float = 1900.0
-    tol_od: float = 0.001  # stop when the measured OD is this close ...
+    tol_od: float = 0.0015  # stop when the measured OD is this close ...
     tol_h: float = 0.0015  # ... and the height no further than this below the goal
     flag_tol: float = 0.003  # a final bowl further than this from the goal (either measure) is flagged
     max_passes: int = 20
@@ -241,7 +244,8 @@ class BowlExpert:
         yield _Pause(st.pause_s)
         self.phases.append("open")
         yield _Move(0.0, zf, st.press_speed)
-        ri = r_in - rho - st.open_back
+        # measured on the simulated clay: the opening sets the final diameter, lighter lumps need it wider
+        ri = r_in - rho - st.open_back + _OPEN_MASS_SLOPE[cfg.task] * (_OPEN_MASS_REF[cfg.task] - cfg.mass_kg)
         yield _Move(ri, zf, st.press_speed * 1.5)
         yield _Move(ri, m.height + rho + cfg.clearance, st.speed)
         yield _Observe()
@@ -252,12 +256,21 @@ class BowlExpert:
             if m.outer_diameter < prev.outer_diameter - 0.008 or m.height < prev.height - 0.008:
                 self.phases.append("slumped")  # the wall folded: a potter would start over
                 break
+            rise = max(m.height - prev.height, 0.0) if self.passes else 0.0
             d_od, d_h = m.outer_diameter / 2 - R, m.height - H
-            if abs(d_od) < cfg.tol_od and d_h > -cfg.tol_h:
+            # stop when tall enough, or when one more pass would overshoot by more than we are short
+            if d_h > -max(cfg.tol_h, 0.5 * rise) and abs(d_od) < cfg.tol_od:
                 break
             zc = m.height + rho + cfg.clearance
             self.passes += 1
-            if d_h < -cfg.tol_h or d_od < -cfg.tol_od:
+            if d_h > -cfg.tol_h and d_od < -cfg.tol_od:
+                # tall enough but narrow: flare the rim out from the inside, over its top part only
+                self.phases.append("flare")
+                ri = min(ri + st.step * float(self.rng.uniform(0.8, 1.2)), R - w_min - rho)
+                yield _Move(ri, zc, st.speed)
+                yield _Move(ri, m.height - 0.012, st.speed)
+                yield _Move(ri, zc + 0.006, st.speed)
+            elif d_h < -cfg.tol_h or d_od < -cfg.tol_od:
                 self.phases.append("inside")
                 ri = min(ri + st.step * float(self.rng.uniform(0.8, 1.2)), R - w_min - rho)
                 yield _Move(ri, zc, st.speed)
@@ -266,7 +279,9 @@ class BowlExpert:
                 yield _Move(ri, zc, st.speed)
             if m.outer_diameter / 2 > R + cfg.tol_od:
                 self.phases.append("outside")
-                ro = max(R, m.outer_diameter / 2 - st.draw_in) + rho
+                # drawing in lifts the wall (~2.5x the draw on thick walls): near the height, draw in less
+                draw = float(np.clip((H - m.height) / 3.0, 0.001, st.draw_in))
+                ro = max(R, m.outer_diameter / 2 - draw) + rho
                 yield _Move(ro, zc, st.speed)
                 yield _Pause(st.pause_s * 0.5)
                 yield _Move(ro, rho + 0.0025, st.speed)
