@@ -48,6 +48,9 @@ def _observation(store: Path, row: int):
 
 
 def run(args: argparse.Namespace) -> dict:
+    from ropotter_core.policy.threads import prefer_passive_openmp
+
+    omp_wait = prefer_passive_openmp()
     import torch
     from tqdm import tqdm
 
@@ -128,6 +131,7 @@ def run(args: argparse.Namespace) -> dict:
             out[e]["ratio_train_samples_per_s"] = out[e]["train_samples_per_s"] / ref["train_samples_per_s"]
     out["target_inference_ms"] = TARGET_MS
     out["threads"] = args.threads
+    out["omp_wait_policy"] = omp_wait
     out["ddim_steps"] = PolicyConfig().num_inference_steps
     out["batch_size"] = args.batch_size
     return out

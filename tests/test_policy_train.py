@@ -242,3 +242,18 @@ def test_policy_input_is_cut_like_the_recorder_writes_it():
         Observation(points=np.zeros((5, 3)), t=0.0, cross_section=cs, cross_section_mask=m), "2d"
     )
     assert mask.sum() == 7 and not pts[7:].any()
+
+
+def test_half_precision_export_is_half_the_size_and_acts_alike(store, tmp_path):
+    cfg = PolicyConfig(encoder="2d", **TINY)
+    tc = dict(batch_size=16, steps=2, warmup_steps=1)
+    train(store, "2d", tmp_path / "a", cfg, TrainConfig(**tc), progress=False)
+    train(store, "2d", tmp_path / "b", cfg, TrainConfig(**tc, export_fp16=True), progress=False)
+    sa, sb = ((tmp_path / d / POLICY).stat().st_size for d in "ab")
+    assert sb < 0.6 * sa
+    obs, pose = _obs(store), Pose(np.array([0.05, 0.0, 0.03]))
+    ca = DiffusionPolicy.from_checkpoint(tmp_path / "a" / POLICY, seed=1).act(obs, pose, 0.0)
+    cb = DiffusionPolicy.from_checkpoint(tmp_path / "b" / POLICY, seed=1).act(obs, pose, 0.0)
+    pa = np.array([t.pose.position for t in ca.targets])
+    pb = np.array([t.pose.position for t in cb.targets])
+    assert np.max(np.abs(pa - pb)) < 1e-3  # within a millimetre

@@ -23,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from ropotter_core.policy.threads import prefer_passive_openmp
+
+    prefer_passive_openmp()
     import torch
 
     from app.cli import print_result

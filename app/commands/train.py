@@ -42,12 +42,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--labels", default="success,unknown", help="episode labels to train on (default: all but failures)"
     )
+    p.add_argument("--export-fp16", action="store_true", help="store policy.pt weights in half precision")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
 def run(args: argparse.Namespace) -> int:
+    from ropotter_core.policy.threads import prefer_passive_openmp
+
+    prefer_passive_openmp()
     from app.cli import print_result
     from ropotter_core.policy.model import PolicyConfig
     from ropotter_core.policy.train import TrainConfig, train
@@ -78,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         seed=args.seed,
         device=args.device,
+        export_fp16=args.export_fp16,
     )
     labels = tuple(x.strip() for x in args.labels.split(",") if x.strip())
     result = train(

@@ -87,6 +87,7 @@ def core_from_checkpoint(ckpt: dict, use_ema: bool = True) -> DiffusionPolicyCor
     cfg = PolicyConfig.from_dict(dict(ckpt["config"]))
     net = DiffusionPolicyNet(cfg)
     weights = ckpt.get("ema_weights") if use_ema and ckpt.get("ema_weights") is not None else ckpt["weights"]
+    weights = {k: v.float() if v.is_floating_point() else v for k, v in weights.items()}  # fp16 export
     try:
         net.load_state_dict(weights, strict=True)
     except RuntimeError as e:

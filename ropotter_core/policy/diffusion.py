@@ -70,9 +70,8 @@ class DiffusionPolicyCore:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")
             self._traced_unet = torch.jit.trace(self.net.unet, (x, k, c), check_trace=False)
-            for _ in range(
-                3
-            ):  # TorchScript profiles and optimises on its first calls: pay that here, not in act()
+            # TorchScript profiles and optimises on its first calls: pay that here, not in act()
+            for _ in range(3):
                 self._traced_unet(x, k, c)
 
     def loss(

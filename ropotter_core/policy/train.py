@@ -43,6 +43,7 @@ class TrainConfig:
     checkpoint_every: int = 500
     seed: int = 0
     device: str = "cpu"
+    export_fp16: bool = False  # policy.pt weights in half precision: half the size (default models)
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -260,12 +261,11 @@ def train(
             "losses": losses,
             "eval_loss_start": eval_start,
         }
-        if final:  # inference only: the EMA weights are the policy
-            return {
-                **base,
-                "weights": {k: v.cpu() for k, v in ema_net.state_dict().items()},
-                "ema_weights": None,
-            }
+        if final:  # inference only: the EMA weights are the policy (upcast to float32 on load)
+            dt = torch.float16 if tc.export_fp16 else torch.float32
+            sd = ema_net.state_dict()
+            weights = {k: v.cpu().to(dt) if v.is_floating_point() else v.cpu() for k, v in sd.items()}
+            return {**base, "weights": weights, "ema_weights": None}
         return {
             **base,
             "weights": {k: v.cpu() for k, v in net.state_dict().items()},
@@ -283,37 +283,43 @@ def train(
     )
     net.train()
     t_start, n_seen = time.perf_counter(), 0
-    while step < total:
-        g = torch.Generator().manual_seed(tc.seed * 100003 + epoch)
-        perm = torch.randperm(S, generator=g)
-        per_rank = math.ceil(S / world)
-        perm = torch.cat([perm, perm[: per_rank * world - S]])  # equal shards, or DDP ranks deadlock
-        shard = perm[rank::world]
-        for b in range(0, per_rank, tc.batch_size):
-            if step >= total:
-                break
-            idx = shard[b : b + tc.batch_size].to(device)
-            loss = core.loss(model, *tensors.batch(idx))
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"training loss became non-finite at step {step}")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            ema.step(net.parameters())
-            step += 1
-            n_seen += idx.numel() * world
-            lv = float(loss.detach())
-            if ddp:  # log the mean over ranks so the curve does not depend on which shard rank 0 saw
-                t = torch.tensor([lv], device=device)
-                torch.distributed.all_reduce(t)
-                lv = float(t) / world
-            losses.append(lv)
-            bar.update(1)
-            bar.set_postfix(loss=f"{lv:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
-            if writer and step % tc.checkpoint_every == 0 and step < total:
-                save_checkpoint(out_dir / LATEST, payload(final=False))
-        epoch += 1
+    try:
+        while step < total:
+            g = torch.Generator().manual_seed(tc.seed * 100003 + epoch)
+            perm = torch.randperm(S, generator=g)
+            per_rank = math.ceil(S / world)
+            perm = torch.cat([perm, perm[: per_rank * world - S]])  # equal shards, or DDP ranks deadlock
+            shard = perm[rank::world]
+            for b in range(0, per_rank, tc.batch_size):
+                if step >= total:
+                    break
+                idx = shard[b : b + tc.batch_size].to(device)
+                loss = core.loss(model, *tensors.batch(idx))
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"training loss became non-finite at step {step}")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sched.step()
+                ema.step(net.parameters())
+                step += 1
+                n_seen += idx.numel() * world
+                lv = float(loss.detach())
+                if ddp:  # log the mean over ranks so the curve does not depend on which shard rank 0 saw
+                    t = torch.tensor([lv], device=device)
+                    torch.distributed.all_reduce(t)
+                    lv = float(t) / world
+                losses.append(lv)
+                bar.update(1)
+                bar.set_postfix(loss=f"{lv:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
+                if writer and step % tc.checkpoint_every == 0 and step < total:
+                    save_checkpoint(out_dir / LATEST, payload(final=False))
+            epoch += 1
+    except KeyboardInterrupt:  # keep what was learned: `--resume` continues from here
+        bar.close()
+        if writer and step > 0:
+            save_checkpoint(out_dir / LATEST, payload(final=False))
+        raise
     bar.close()
     elapsed = time.perf_counter() - t_start
     net.eval()
