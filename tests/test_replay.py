@@ -70,3 +70,18 @@ def test_replay_cli_json_and_observation_mode(recorded, tmp_path, capsys):
     shutil.rmtree(tmp_path / "noframes.zarr" / "frames" / "episode_0")
     r = replay_episode(EpisodeStore.open(tmp_path / "noframes.zarr"), 0)
     assert r.mode == "observations" and r.identical, r.diffs
+
+
+def test_committed_session_replays_without_drift():
+    """tests/data/replay_session.zarr was recorded by the project's own tools; if perception or the
+    estimator change what they make of the same frames, this fails. After an intended change,
+    re-record it with `python3 tests/data/make_replay_session.py`."""
+    from pathlib import Path
+
+    p = Path(__file__).parent / "data" / "replay_session.zarr"
+    st = EpisodeStore.open(p)
+    r = replay_episode(st, 0)
+    assert r.mode == "frames" and r.n_frames == 58
+    assert r.n_obs_replayed == r.n_obs_recorded == 3
+    drift = {k: v for k, v in r.diffs.items() if v > 1e-6}
+    assert not drift, f"replayed outputs drifted from the recording: {drift}"
