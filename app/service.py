@@ -253,6 +253,7 @@ class CellService:
         self.watchers = 0  # telemetry websockets
         self.viser_clients = 0
         self._cell: Any = None
+        self._cameras: Any = None  # a RealSense source (sim frames come with the cell's ticks)
         self._finger: Any = None
         self._T_W_B: np.ndarray | None = None
         self._loop: Any = None
@@ -284,6 +285,9 @@ class CellService:
     _LAZY = ("policy",)
 
     def _probe_all(self) -> None:
+        self.components["cameras"] = Component(
+            "cameras", True, "simulated (the cell's)" if self.config.cameras == "sim" else "realsense (opened at start)"
+        )
         for name, (module, names) in self._PIECES.items():
             if name in self._LAZY:
                 ok = importlib.util.find_spec(module) is not None if _parent_exists(module) else False
@@ -346,6 +350,18 @@ class CellService:
         """Compose cell, robot backend, browser input and control loop (25 Hz, real-time clock)."""
         P = self._pieces
         finger = None
+        if self.config.cameras == "realsense":
+            # real cameras look at a real cell: no simulated clay (its measures show as unavailable)
+            self._mark("cell", False, "not simulated: --cameras realsense watches the real cell")
+            try:
+                from ropotter_core.cameras.sources import make_camera_source
+
+                self._cameras = make_camera_source(
+                    "realsense", list(self.config.camera_serials) or None, self.config.calibration
+                )
+                self._mark("cameras", True, f"realsense {','.join(self.config.camera_serials) or '(all)'}")
+            except Exception as e:  # no device, wrong calibration: say so, keep the arm usable
+                self._mark("cameras", False, f"realsense: {type(e).__name__}: {e}")
         if self.available("cell"):
             cell_cfg = P["cell"]["CellConfig"]()
             self._cell = P["cell"]["Cell"](cell_cfg)
@@ -448,7 +464,8 @@ class CellService:
         )
         for ev in rec.events:
             self._submit(lambda ev=ev: self._handle_event(ev))
-        if (ct is not None and ct.frames and self._perception is not None) or self._recorder_active():
+        has_frames = self._cameras is not None or (ct is not None and bool(ct.frames))
+        if (has_frames and self._perception is not None) or self._recorder_active():
             self._submit(lambda: self._pipeline(rec))
         self._publish(snap)
 
@@ -479,7 +496,10 @@ class CellService:
         """One tick's heavy half, in tick order: perception of its frames (-> observation, mesh, policy),
         then the recorder row with the observation that tick delivered."""
         ct = rec.cell
-        frames = tuple(ct.frames) if ct is not None else ()
+        if self._cameras is not None:
+            frames = tuple(self._cameras.frames(rec.t_actual))
+        else:
+            frames = tuple(ct.frames) if ct is not None else ()
         obs = self._perceive(frames, rec.state.finger_pose) if frames and self._perception is not None else None
         r = self._recorder
         if r is not None and r.recording:

@@ -192,3 +192,21 @@ def test_teleop_websocket_watcher_refused_and_ping(client):
         assert err["type"] == "error" and "watching" in err["detail"]
         ws.send_text("{broken")
         assert ws.receive_json()["type"] == "error"
+
+
+def test_realsense_without_a_camera_is_reported_not_faked(dirs):
+    svc = CellService(ServiceConfig(sessions_dir=dirs[0], checkpoints_dir=dirs[1], cameras="realsense", start_loop=False))
+    with TestClient(create_app(svc, viser_port=None)) as c:
+        comps = {x["name"]: x for x in c.get("/api/health").json()["components"]}
+        assert comps["cameras"]["available"] is False and "RealSense" in comps["cameras"]["detail"]
+        assert comps["cell"]["available"] is False  # no simulated clay behind real cameras
+        assert c.get("/api/state").json()["clay"] is None
+
+
+def test_bad_service_config_is_a_clear_error(dirs):
+    with pytest.raises(ValueError, match="robot_host"):
+        ServiceConfig(robot="franky")
+    with pytest.raises(ValueError, match="cameras"):
+        ServiceConfig(cameras="webcam")
+    with pytest.raises(ValueError, match="mass_kg"):
+        ServiceConfig(mass_kg=0.0)
