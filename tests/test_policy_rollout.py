@@ -87,6 +87,7 @@ def test_rollout_command_bad_input(tmp_path, capsys):
         RolloutConfig(task="vase")
 
 
+@pytest.mark.slow
 def test_bench_policy_command_reports_each_encoder(capsys):
     argv = (
         "bench policy --json --reps 1 --train-steps 1 --batch-size 4 --encoders 2d --no-reference --threads 1"
