@@ -202,6 +202,8 @@ def bench_franky(n: int) -> dict:
             r.move(franky.JointMotion(goal), asynchronous=True)
             ref.append(moved(lambda: np.array(r.current_joint_state.position), q_before, goal, ts[0]))
             time.sleep(0.3)
+        # drop every handle on the franky.Robot while the server still runs: its destructor waits on it
+        r = None
         b.close()
     o, f = float(np.nanmedian(ours)), float(np.nanmedian(ref))
     return {"franky_roundtrip_ms": o, "franky_ref_raw_ms": f, "franky_ratio": o / f,

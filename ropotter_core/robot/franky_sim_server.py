@@ -4,6 +4,9 @@ a console without hardware: ``with EmbeddedFrankySim() as sim: FrankyBackend(sim
 The server binds the first free 127.x.y.z loopback address and runs its 1 kHz loop in a daemon thread.
 ``inject_reflex()`` makes the server abort the running motion with a ``kReflexAborted`` reply, which is
 exactly what a real FR3 sends after a reflex; franky-sim never does this by itself.
+
+Close every client (``FrankyBackend.close()``, and drop any ``franky.Robot`` handle) before ``stop()``:
+a healthy ``franky.Robot`` whose server vanished blocks in its destructor.
 """
 
 from __future__ import annotations
