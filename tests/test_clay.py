@@ -142,7 +142,7 @@ def test_no_clay_in_swept_volume_after_a_plunge():
     # and the cut is tight: clay begins right outside the finger's sweep
     r_edge = 0.02 + FINGER.radius
     k = int(0.03 / s.dz)
-    assert s.profile[k, 0] == pytest.approx(r_edge, abs=2e-5)
+    assert s.profile[k, 0] == pytest.approx(r_edge, abs=3e-5)  # the sweep carries a 20 um margin
 
 
 def test_pressing_down_opens_a_cavity_and_builds_a_rim():

@@ -82,7 +82,7 @@ class ClayConfig:
     slump_slenderness: float = 30.0  # lambda: wall height above a slice over its thickness before it buckles
     slump_min_thickness: float = 0.0015  # t_min
     substep: float = 0.001  # finger motion per internal sub-step (scallops between sub-poses: ~20 um)
-    cut_margin: float = 2e-6  # the sweep is grown by this much (m) to absorb the extremum search's error
+    cut_margin: float = 2e-5  # the sweep is grown by this much (m): the extremum search is good to ~15 um
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.mass_kg) and self.mass_kg > 0):
@@ -404,27 +404,51 @@ def finger_sweep(
     valid &= ~flat | (np.abs(zz - P0[..., 2]) <= rho)
     ulo = np.clip(ulo_raw, 0.0, 1.0)
     uhi = np.clip(uhi_raw, 0.0, 1.0)
-    tgrid = np.linspace(0.0, 1.0, n_samples)[None, None, :]
     rho2 = rho * rho
 
-    def evaluate(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # Sample in theta with z - c_z(u) = -rho sin(theta): then w = rho cos(theta) and u are smooth in
+    # theta (in u, w has a square-root edge where the extremum often sits, which sampling misses).
+    safe = np.where(flat, 1.0, dzp)
+    u0 = (zz - P0[..., 2]) / safe
+    with np.errstate(invalid="ignore"):
+        s_a = np.clip((ulo - u0) * safe / rho, -1.0, 1.0)
+        s_b = np.clip((uhi - u0) * safe / rho, -1.0, 1.0)
+    th_lo = np.arcsin(np.minimum(s_a, s_b))
+    th_hi = np.arcsin(np.maximum(s_a, s_b))
+    span = th_hi - th_lo
+    uspan = uhi - ulo
+
+    def evaluate(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """f = q + w and q - w at relative positions t in [0, 1] of each (pose, slice) range."""
+        th = th_lo + span * t
+        u = np.where(flat, ulo + uspan * t, u0 + (rho / safe) * np.sin(th))
         c = P0 + u[..., None] * D
-        w = np.sqrt(np.maximum(rho2 - (zz - c[..., 2]) ** 2, 0.0))
+        w = np.where(flat, np.sqrt(np.maximum(rho2 - (zz - c[..., 2]) ** 2, 0.0)), rho * np.cos(th))
         q = np.hypot(c[..., 0], c[..., 1])
         return q + w, q - w
 
-    def extremum(sign: float) -> np.ndarray:
-        u = ulo + (uhi - ulo) * tgrid  # (P,Z,S)
-        f = evaluate(u)[0 if sign > 0 else 1] * sign
-        best = np.argmax(f, axis=-1)[..., None]
-        h = (uhi - ulo) / (n_samples - 1)
-        ub = np.take_along_axis(u, best, axis=-1)
-        u_fine = np.clip(ub + h * np.linspace(-1.0, 1.0, n_samples)[None, None, :], ulo, uhi)
-        f_fine = evaluate(u_fine)[0 if sign > 0 else 1] * sign
-        return np.maximum(f.max(axis=-1), f_fine.max(axis=-1)) * sign
+    def extremum(f: np.ndarray) -> np.ndarray:
+        """Max over samples, refined by the vertex of the parabola through the best three."""
+        i = np.clip(np.argmax(f, axis=-1), 1, f.shape[-1] - 2)[..., None]
+        f0 = np.take_along_axis(f, i - 1, axis=-1)[..., 0]
+        f1 = np.take_along_axis(f, i, axis=-1)[..., 0]
+        f2 = np.take_along_axis(f, i + 1, axis=-1)[..., 0]
+        den = 2.0 * f1 - f0 - f2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            vertex = np.where(den > 1e-15, f1 + (f2 - f0) ** 2 / (8.0 * den), f1)
+        return np.maximum(f.max(axis=-1), np.minimum(vertex, f1 + np.abs(f2 - f0)))
 
-    b = extremum(+1.0)
-    a = np.maximum(extremum(-1.0), 0.0)
+    tg = np.linspace(0.0, 1.0, n_samples)
+    f_hi, f_lo = evaluate(np.broadcast_to(tg, span.shape[:-1] + (n_samples,)))
+    h = 1.0 / (n_samples - 1)
+    fine = np.linspace(-1.0, 1.0, n_samples) * h
+    out = []
+    for f, sign in ((f_hi, 1.0), (f_lo, -1.0)):
+        best = tg[np.argmax(sign * f, axis=-1)][..., None]
+        t_fine = np.clip(best + fine, 0.0, 1.0)
+        g = evaluate(t_fine)[0 if sign > 0 else 1] * sign
+        out.append(np.maximum(extremum(g), (sign * f).max(axis=-1)) * sign)
+    b, a = out[0], np.maximum(out[1], 0.0)
     touched = valid[..., 0]
     b = np.where(touched, b, -np.inf).max(axis=0)
     a = np.where(touched, a, np.inf).min(axis=0)
@@ -525,7 +549,7 @@ class ClayModel:
         zmax = max(p0[:, 2].max(), p1[:, 2].max()) + finger.radius
         # slices that can be carved, plus a band above the clay where deposits must avoid the finger
         k0 = max(int(np.floor(zmin / self.dz)), 0)
-        k1 = min(int(np.ceil(zmax / self.dz)) + 1, self.n_slices, n_used + 80)
+        k1 = min(int(np.ceil(zmax / self.dz)) + 1, self.n_slices, n_used + 24)
         if k1 <= k0:
             return
         z = (np.arange(k0, k1) + 0.5) * self.dz
