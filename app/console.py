@@ -122,6 +122,8 @@ class ViserConsole:
         self._seen: dict[str, int] = {}
         self._status_hold_until = 0.0
         self._last_q: np.ndarray | None = None
+        self._sessions_due = 0.0
+        self._goal_task = ""
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -167,10 +169,7 @@ class ViserConsole:
             )
             for name, (pos, rgb) in markers.items():
                 sc.add_icosphere(f"/wheel/marker_{name}", radius=0.008, color=rgb, position=tuple(pos))
-        ghost_v, ghost_f = revolve(self.service.goal_profile())
-        self.nodes["goal"] = sc.add_mesh_simple(
-            "/goal", ghost_v, ghost_f, color=GOAL_RGB, opacity=0.18, side="double", cast_shadow=False
-        )
+        self._add_goal()
         self.nodes["cloud"] = sc.add_point_cloud(
             "/clay/cloud", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8), point_size=0.0025,
             precision="float32", visible=False,
@@ -201,6 +200,16 @@ class ViserConsole:
         base = self.service.robot_base() if self.load_robot else None
         if base is not None:
             self._add_robot(base)
+
+    def _add_goal(self) -> None:
+        """The goal bowl's ghost (redrawn when a clay reset changes the task)."""
+        if self.nodes.get("goal") is not None:
+            self.nodes["goal"].remove()
+        self._goal_task = self.service.task
+        v, f = revolve(self.service.goal_profile())
+        self.nodes["goal"] = self.server.scene.add_mesh_simple(
+            "/goal", v, f, color=GOAL_RGB, opacity=0.18, side="double", cast_shadow=False
+        )
 
     def _add_robot(self, T_W_B: np.ndarray) -> None:
         try:
@@ -361,11 +370,14 @@ class ViserConsole:
                 "/chunk/spline", scene.chunk_positions, thickness=0.002, color=(40, 120, 255)
             )
             sent += 2
-        self._apply_visibility(scene)
+        if st["task"] != self._goal_task:
+            self._add_goal()
+            sent += 1
+        self._apply_visibility(scene, st)
         self._update_panels(st)
         self.messages_sent += sent
 
-    def _apply_visibility(self, scene: Any) -> None:
+    def _apply_visibility(self, scene: Any, st: dict) -> None:
         n, g = self.nodes, self.gui
         self.service.want_raw = bool(g["show_raw"].value)
         want = {
@@ -373,7 +385,7 @@ class ViserConsole:
             "raw": g["show_raw"].value and scene.raw_points is not None,
             "cs": g["show_cs"].value and scene.cross_section is not None,
             "goal": g["show_goal"].value,
-            "chunk_axes": scene.chunk_positions is not None and self.service.state_dict()["rollout"]["active"],
+            "chunk_axes": scene.chunk_positions is not None and st["rollout"]["active"],
         }
         for k, v in want.items():
             if n[k].visible != bool(v):
@@ -393,9 +405,12 @@ class ViserConsole:
         if st["estop"] or time.monotonic() > self._status_hold_until:
             if self.gui["status"].content != status:
                 self.gui["status"].content = status
-        eps = episodes_markdown(self.service.sessions())
-        if self.gui["episodes"].content != eps:
-            self.gui["episodes"].content = eps
+        now = time.monotonic()
+        if now >= self._sessions_due:  # a folder walk + store opens: every 2 s, not every frame
+            self._sessions_due = now + 2.0
+            eps = episodes_markdown(self.service.sessions())
+            if self.gui["episodes"].content != eps:
+                self.gui["episodes"].content = eps
 
 
 def _fmt(v: float | None, unit: str, scale: float = 1.0, digits: int = 1) -> str:
@@ -426,7 +441,9 @@ def state_markdown(st: dict, service: CellService) -> str:
 def episodes_markdown(sessions: list[dict]) -> str:
     if not sessions:
         return "_no sessions yet_"
-    lines = ["| session | episodes |", "|---|---|"]
+    lines = ["| session | episodes | success / failure |", "|---|---|---|"]
     for s in sessions[-10:]:
-        lines.append(f"| {s['name']} | {s['episodes'] if s['episodes'] is not None else '?'} |")
+        n = s["episodes"] if s["episodes"] is not None else "?"
+        ok, bad = s["labels"].count("success"), s["labels"].count("failure")
+        lines.append(f"| {s['name']} | {n} | {ok} / {bad} |")
     return "\n".join(lines)

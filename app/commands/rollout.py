@@ -9,7 +9,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True, help="checkpoint (OUT/policy.pt from `ropotter train`)")
     p.add_argument("--task", choices=("wide", "tall"), default="wide")
     p.add_argument("--mass", type=float, default=250.0, help="clay mass, g")
-    p.add_argument("--seconds", type=float, default=60.0, help="cell time to run, s")
+    p.add_argument(
+        "--seconds", type=float, default=None, help="cell time, s (default: the longest demo, else 60)"
+    )
     p.add_argument(
         "--demos", default=None, help="demonstration store for BCD (default: the checkpoint's dataset)"
     )
@@ -21,6 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
     from pathlib import Path
 
     from ropotter_core.policy.threads import prefer_passive_openmp
@@ -31,20 +34,29 @@ def run(args: argparse.Namespace) -> int:
     from app.cli import print_result
     from ropotter_core.policy.checkpoint import load_checkpoint
     from ropotter_core.policy.inference import DiffusionPolicy
-    from ropotter_core.policy.rollout import RolloutConfig, demonstrated_bowls, run_rollout
+    from ropotter_core.policy.rollout import RolloutConfig, demo_duration_s, demonstrated_bowls, run_rollout
 
     torch.set_num_threads(2)
-    cfg = RolloutConfig(
+    cfg = RolloutConfig(  # bad task/mass/seconds are refused before anything is loaded
         task=args.task,
         mass_kg=args.mass / 1e3,
-        seconds=args.seconds,
+        seconds=args.seconds or 60.0,
         budget_ms=args.budget_ms,
         seed=args.seed,
     )
     ckpt = load_checkpoint(args.policy)
-    policy = DiffusionPolicy.from_checkpoint(args.policy, device=args.device, seed=args.seed)
+    if args.demos is not None and not Path(args.demos).exists():
+        raise FileNotFoundError(f"--demos {args.demos} does not exist")
     demos_path = args.demos or ckpt.get("dataset_path")
-    demos = demonstrated_bowls(demos_path) if demos_path and Path(demos_path).exists() else None
+    have_demos = bool(demos_path) and Path(demos_path).exists()
+    seconds = (
+        args.seconds
+        if args.seconds is not None
+        else ((demo_duration_s(demos_path) if have_demos else None) or 60.0)
+    )
+    cfg = dataclasses.replace(cfg, seconds=seconds)
+    policy = DiffusionPolicy.from_checkpoint(args.policy, device=args.device, seed=args.seed)
+    demos = demonstrated_bowls(demos_path) if have_demos else None
     report = run_rollout(
         policy, cfg, demos=demos, needs_mesh=policy.encoder == "mesh", progress=not args.no_progress
     )
