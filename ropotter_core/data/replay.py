@@ -23,7 +23,7 @@ import numpy as np
 from ropotter_core.data.store import EpisodeStore
 from ropotter_core.types import CameraFrame, CameraIntrinsics, Observation, Pose
 
-BATCH = 32  # frames decoded per read
+BATCH = 64  # frames decoded per read (a multiple of the store's 8-frame chunks)
 
 
 @dataclass(frozen=True)

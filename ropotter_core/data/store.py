@@ -237,15 +237,24 @@ class EpisodeStore:
         if len(eps) < len(ends):
             raise StoreError(f"{self.path}: attribute 'episodes' has {len(eps)} entries for {len(ends)} episodes")
 
+    def _index(self) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        """(episode_ends, obs_episode_ends, episodes): cached on a read-only store (replay asks often)."""
+        if not self.writable and getattr(self, "_idx", None) is not None:
+            return self._idx
+        idx = (self.episode_ends, self.obs_episode_ends, self.episodes)
+        if not self.writable:
+            self._idx = idx
+        return idx
+
     def episode(self, k: int) -> EpisodeView:
-        n = self.n_episodes
+        ends, oends, eps = self._index()
+        n = len(ends)
         if not isinstance(k, int | np.integer) or not (-n <= k < n):
             raise ValueError(f"episode {k} out of range: {self.path} holds {n} episodes")
         k = int(k) % n
-        ends, oends = self.episode_ends, self.obs_episode_ends
         s = int(ends[k - 1]) if k else 0
         os_ = int(oends[k - 1]) if k else 0
-        return EpisodeView(k, slice(s, int(ends[k])), slice(os_, int(oends[k])), self.episodes[k])
+        return EpisodeView(k, slice(s, int(ends[k])), slice(os_, int(oends[k])), eps[k])
 
     def read_ticks(self, k: int, keys: list[str] | tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         ep = self.episode(k)
