@@ -106,3 +106,12 @@ def test_mesh_policy_rollout_runs_the_estimator(store, tmp_path, capsys):
     pol = DiffusionPolicy.from_checkpoint(ckpt, seed=0)
     rep = run_rollout(pol, RolloutConfig(seconds=2.0), needs_mesh=True, progress=False)
     assert rep.chunks >= 1
+
+
+def test_demonstrated_bowls_are_each_episodes_last_observation(store):
+    import zarr
+
+    bowls = demonstrated_bowls(store)
+    d = zarr.open_group(str(store), mode="r")["data"]
+    assert len(bowls) == 2
+    np.testing.assert_array_equal(bowls[1], d["point_cloud"][56])  # episode 2: ticks 32..63, fresh every 8

@@ -12,6 +12,7 @@ and the BCD of the last perceived cloud to the demonstrated bowls' last perceive
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,6 +71,15 @@ class RolloutReport:
         d = dataclasses.asdict(self)
         d.pop("final_points")
         return d
+
+
+def demo_duration_s(path: str | Path) -> float | None:
+    """The longest demonstrated episode (s), from the store's episode metadata; None when unknown."""
+    import zarr
+
+    eps = zarr.open_group(str(path), mode="r").attrs.get("episodes", [])
+    d = [float(e["duration_s"]) for e in eps if isinstance(e, dict) and e.get("duration_s")]
+    return max(d) if d else None
 
 
 def demonstrated_bowls(path: str | Path) -> list[np.ndarray]:
@@ -135,8 +145,8 @@ def run_rollout(
         if pending and session.loop.now >= pending[0][0]:
             session.loop.submit_chunk(pending.pop()[1])  # delivered when inference would have finished
         st = session.tick()
-        for r in st.record.reasons:
-            key = r.split("(")[0].strip()
+        for r in st.record.reasons:  # counted by kind: "step limited # -> # mm"
+            key = re.sub(r"\d+(\.\d+)?", "#", r)
             notes[key] = notes.get(key, 0) + 1
     od_gt, h_gt = session.ground_truth()
     final = last_obs[0] if last_obs else session.last_observation
