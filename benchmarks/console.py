@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import tempfile
 import threading
 import time
@@ -186,7 +187,10 @@ def run(args: argparse.Namespace) -> dict:
                 time.sleep(0.1)
             phase["on"] = False
             res = _jitter(list(ticks), period)
-            res["overruns"] = svc._loop.stats().overruns - over0
+            ls = svc._loop.stats()
+            res["overruns"] = ls.overruns - over0
+            res["work_p99_ms"] = ls.work_p99_ms
+            res["load_avg"] = os.getloadavg()[0]
             return res, (consoles[0].messages_sent - sent0) if consoles else 0
 
         time.sleep(1.0)  # settle
@@ -225,6 +229,11 @@ def run(args: argparse.Namespace) -> dict:
         "overruns": loaded["overruns"],
         "overruns_0_clients": ref["overruns"],
         "jitter_max_ms": loaded.get("jitter_max_ms"),
+        "tick_work_p99_ms": loaded["work_p99_ms"],
+        "tick_work_p99_ms_0_clients": ref["work_p99_ms"],
+        # other processes on this machine: a jitter measured at a load above the core count is theirs too
+        "load_avg_1min": loaded["load_avg"],
+        "cpu_cores": os.cpu_count(),
         "telemetry_msgs_per_s_per_client": float(np.mean(counts["telemetry"]) / dur) if args.watchers else 0.0,
         "viser_msgs_per_s_per_client": float(np.mean(counts["viser"]) / dur) if args.watchers else 0.0,
         "viser_scene_updates_per_s": loaded_sent / args.seconds,
