@@ -235,3 +235,15 @@ def test_full_chain_with_the_simulated_cell(kin):
     assert np.isclose(cell.t, recs[-1].t_actual, atol=1e-9)
     last = recs[-1]
     assert np.allclose(last.cell.finger_pose.position, last.state.finger_pose.position)
+
+
+def test_refused_commands_re_anchor_the_safety_reference(kin):
+    """An unreachable target is refused by the backend; the next command steps from the real arm."""
+    loop = make_loop(kin, input_source=Script(Pose(np.array([0.0, 0.0, 0.10]))))
+    loop.run(n_ticks=3)
+    loop.backend.command(PoseTarget(Pose(np.array([1.5, 0.0, 0.1])), "test", loop.now))
+    assert not loop.backend.state().ok
+    loop.safety.last_command = Pose(np.array([0.1, 0.1, 0.2]))  # a stale reference far from the arm
+    rec = loop.run(n_ticks=1) and loop.last_record
+    assert any("backend: target refused" in r for r in rec.reasons)
+    assert np.linalg.norm(rec.command.pose.position - rec.state.finger_pose.position) <= 0.005 + 1e-9

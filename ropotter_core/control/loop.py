@@ -279,6 +279,9 @@ class ControlLoop:
                 self.safety.reset_estop(state.finger_pose)
         if not state.ok and not self.safety.estopped:
             notes.append(f"backend: {state.error}")
+            # the arm did not take the last command: step from where it really is, not from a
+            # command it refused (otherwise teleop would drift away from the arm)
+            self.safety.last_command, _ = self.safety.clamp_static(state.finger_pose)
 
         dec: SafetyDecision = self.safety.filter(target, state.finger_pose, t)
         if dec.stop_now:
