@@ -462,6 +462,11 @@ class CellService:
             clay=clay,
             loop=loop,
         )
+        if rec.estopped and self._rollout["active"]:  # an e-stop from any source ends a rollout
+            with self._lock:
+                self._rollout["active"] = False
+                self._policy = None
+            self._loop.set_input(self._browser)
         for ev in rec.events:
             self._submit(lambda ev=ev: self._handle_event(ev))
         has_frames = self._cameras is not None or (ct is not None and bool(ct.frames))
