@@ -163,3 +163,27 @@ def test_bad_input_raises_at_init_and_is_flagged_during_a_session():
     assert few.ok and "few_observed_points" in few.flags
     again = est.step(section, None, t=0.4)
     assert again.ok
+
+
+def test_finger_comes_from_the_joint_angles_when_given():
+    """Algorithm 1 line 7: FK of q places the finger; q wins over a stale pose; bad q is a flagged step."""
+    from ropotter_core.robot import FR3Kinematics
+    from ropotter_core.types import RobotState
+
+    kin = FR3Kinematics(finger=FINGER)
+    section = block_section(np.random.default_rng(0))
+    z_top = float(section[:, 1].max())
+    target = Pose(np.array([0.004, 0.0, z_top + FINGER.radius - 0.003]))
+    ik = kin.ik(target)
+    assert ik.success
+    by_pose, by_q, by_state = (MeshEstimator(section, config=MeshEstimatorConfig(), kinematics=kin) for _ in range(3))
+    sides = section[section[:, 1] < z_top - 0.004]
+    a = by_pose.step(sides, kin.finger_pose(ik.q), t=0.04)
+    stale = Pose(np.array([0.0, 0.0, 0.2]))  # far above the clay: no contact if it were used
+    b = by_q.step(sides, stale, t=0.04, q=ik.q)
+    c = by_state.step(sides, RobotState(ik.q, stale, 0.04), t=0.04)
+    assert a.n_contact > 0 and np.array_equal(a.vertices, b.vertices) and np.array_equal(a.vertices, c.vertices)
+    bad = by_q.step(sides, None, t=0.08, q=np.full(7, np.nan))
+    assert not bad.ok and "finite" in bad.flags[1] and np.array_equal(bad.vertices, b.vertices)
+    with pytest.raises(ValueError, match="finger_pose"):
+        MeshEstimator(section, kinematics=object())

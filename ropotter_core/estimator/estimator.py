@@ -2,9 +2,12 @@
 
 One ``step`` is lines 7-17 of Algorithm 1 on the current cross-section observation:
 
-* finger points (line 7): the finger pose from forward kinematics of the joint angles, given here as a
-  ``Pose`` in W by the caller (the cell or the robot backend); it becomes the finger's trace in the
-  cross-section plane (``contact.finger_trace``: the finger revolved about the wheel axis, at |r| on
+* finger points (line 7): from the robot's joint angles x_t: ``step(..., q=q)`` runs forward kinematics
+  (``robot.kinematics.FR3Kinematics.finger_pose``, pinocchio, the finger mounted on the flange) to the
+  finger pose in W; without q (a replayed dataset with poses only, or no kinematics configured) the
+  caller's finger ``Pose`` is used. The finger's hull is the capsule ``FingerGeometry`` at that pose
+  (its axis segment and radius are the hull exactly; ``finger_surface_points`` only samples it). It
+  becomes the finger's trace in the cross-section plane (``contact.finger_trace``: the finger revolved about the wheel axis, at |r| on
   both halves of the section);
 * line 8, remove the points inside the finger: for a revolving clay the finger's convex hull at every
   azimuth of the revolution maps onto that trace, so observed section points inside the trace are
@@ -43,7 +46,7 @@ from ropotter_core.estimator.arap import SmoothedArap2D, triangle_areas
 from ropotter_core.estimator.contact import finger_trace, push_out
 from ropotter_core.estimator.fit import FitConstraints, move_vertices_to_fit
 from ropotter_core.estimator.mesh_init import CrossSectionMesh, build_initial_mesh, validate_cross_section
-from ropotter_core.types import FingerGeometry, Pose
+from ropotter_core.types import FingerGeometry, Pose, RobotState
 
 
 @dataclass(frozen=True)
@@ -114,9 +117,15 @@ class MeshEstimator:
         finger: FingerGeometry | None = None,
         config: MeshEstimatorConfig | None = None,
         t: float = 0.0,
+        kinematics=None,
     ) -> None:
+        """``kinematics``: an ``FR3Kinematics`` (or anything with ``finger_pose(q) -> Pose``) for steps
+        given joint angles; built on first use with this finger when not given."""
         self.config = config or MeshEstimatorConfig()
         self.finger = finger or FingerGeometry()
+        self._kin = kinematics
+        if kinematics is not None and not callable(getattr(kinematics, "finger_pose", None)):
+            raise ValueError("kinematics must provide finger_pose(q)")
         c = self.config
         self.m0: CrossSectionMesh = build_initial_mesh(
             first_cross_section, spacing=c.spacing, wheel_z=c.wheel_z, min_points=c.min_points
@@ -144,10 +153,34 @@ class MeshEstimator:
     def vertices(self) -> np.ndarray:
         return self._last.vertices.copy()
 
-    def step(self, observed: np.ndarray | None, finger_pose: Pose | None, t: float) -> MeshEstimate:
-        """Lines 7-17 of Algorithm 1 for one time step; never raises on bad data (see module doc)."""
+    def finger_pose_from(self, q: np.ndarray) -> Pose:
+        """Algorithm 1 line 7: forward kinematics of the joint angles q (7,) to the finger pose in W."""
+        if self._kin is None:
+            from ropotter_core.robot.kinematics import FR3Kinematics
+
+            self._kin = FR3Kinematics(finger=self.finger)
+        return self._kin.finger_pose(q)
+
+    def step(
+        self,
+        observed: np.ndarray | None,
+        finger_pose: Pose | RobotState | None,
+        t: float,
+        q: np.ndarray | None = None,
+    ) -> MeshEstimate:
+        """Lines 7-17 of Algorithm 1 for one time step; never raises on bad data (see module doc).
+
+        The finger comes from the joint angles when there are any (``q``, or a ``RobotState`` passed
+        as ``finger_pose``), else from the given pose; bad joint angles fail the step (flagged).
+        """
         self.steps += 1
         try:
+            if isinstance(finger_pose, RobotState):
+                if q is None and finger_pose.q is not None and np.size(finger_pose.q):
+                    q = finger_pose.q
+                finger_pose = finger_pose.finger_pose
+            if q is not None:
+                finger_pose = self.finger_pose_from(q)
             return self._step(observed, finger_pose, float(t))
         except (ValueError, FloatingPointError, np.linalg.LinAlgError, RuntimeError) as e:
             self.failed_steps += 1

@@ -128,6 +128,36 @@ def _trace_polygon(trace, grow: float) -> list[np.ndarray]:
     return polys
 
 
+class _Robot:
+    """The kinematic FR3 (the default robot backend) following the scripted finger path.
+
+    Algorithm 1 takes the robot's joint angles: each tick the script's pose is commanded (IK), the arm
+    moves under its joint velocity and acceleration limits, and the cell's finger and the estimator's
+    finger both come from the arm's joint angles by forward kinematics.
+    """
+
+    def __init__(self, finger, traj, dt: float) -> None:
+        from ropotter_core.robot import FR3Kinematics, KinematicSimBackend
+
+        self.kin = FR3Kinematics(finger=finger)
+        self.backend = KinematicSimBackend(self.kin, velocity_scale=1.0, max_acceleration=20.0)
+        self.traj, self.dt = traj, dt
+        start = self.kin.ik(traj(dt))
+        if not start.success:
+            raise RuntimeError(f"the scripted bowl path starts out of reach: {start.reason}")
+        self.backend.reset(start.q)
+
+    def step(self, t: float):
+        from ropotter_core.types import PoseTarget
+
+        self.backend.command(PoseTarget(self.traj(t), "script", t))
+        self.backend.advance(self.dt)
+        state = self.backend.state()
+        if state.error:
+            raise RuntimeError(f"the robot refused the scripted path at t={t:.2f} s: {state.error}")
+        return state
+
+
 def revolve(section_xz: np.ndarray, n: int) -> np.ndarray:
     """(N,2) section points revolved about the wheel axis at ``n`` angles: (N*n, 3) in W."""
     r = np.abs(section_xz[:, 0])
@@ -180,12 +210,14 @@ def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None, v
         "Mesh w/o ARAP": MeshEstimatorConfig(use_arap=False),
         "Mesh [Proposed]": MeshEstimatorConfig(),
     }
-    ests = {k: MeshEstimator(first, finger, c, t=0.0) for k, c in variants.items()}
+    robot = _Robot(finger, traj, cfg.dt)
+    ests = {k: MeshEstimator(first, finger, c, t=0.0, kinematics=robot.kin) for k, c in variants.items()}
     n_ticks = int(round(cfg.duration / cfg.dt))
     prev, obs, failed, n_obs, coverage = None, first, 0, 1, []
     for k in range(1, n_ticks + 1):
         t = k * cfg.dt
-        pose = traj(t)
+        state = robot.step(t)
+        pose = state.finger_pose
         clay.step(finger, prev, pose)
         prev = pose
         if k % cfg.obs_every == 0:
@@ -193,7 +225,7 @@ def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None, v
             n_obs += 1
             coverage.append(len(obs) / max(len(clay.state().cross_section(cfg.section_spacing)), 1))
         for est in ests.values():
-            failed += not est.step(obs, pose, t).ok
+            failed += not est.step(obs, None, t, q=state.q).ok
         if progress is not None:
             progress.update(1)
 
@@ -261,12 +293,14 @@ def run_cell_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=No
         "Mesh w/o ARAP": MeshEstimatorConfig(use_arap=False),
         "Mesh [Proposed]": MeshEstimatorConfig(),
     }
-    ests = {k: MeshEstimator(first, finger, c, t=cell.t) for k, c in variants.items()}
+    robot = _Robot(finger, traj, cfg.dt)
+    ests = {k: MeshEstimator(first, finger, c, t=cell.t, kinematics=robot.kin) for k, c in variants.items()}
     t_start = cell.t
     n_ticks = int(round(cfg.duration / cfg.dt))
     obs, failed, n_obs, sizes = first, 0, 1, []
     for k in range(1, n_ticks + 1):
-        pose = traj(k * cfg.dt)
+        state = robot.step(k * cfg.dt)
+        pose = state.finger_pose
         tick = cell.step(cfg.dt, pose)
         for f in tick.frames:
             o = perc.process(f, pose).observation
@@ -275,7 +309,7 @@ def run_cell_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=No
                 n_obs += 1
                 sizes.append(len(obs))
         for est in ests.values():
-            failed += not est.step(obs, pose, tick.t).ok
+            failed += not est.step(obs, None, tick.t, q=state.q).ok
         if progress is not None:
             progress.update(1)
     cell.park_finger()
