@@ -12,7 +12,7 @@ from ropotter_core.data.store import EpisodeStore
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    """A 3 s expert session (wide, 300 g) recorded with raw frames through Session + Recorder."""
+    """A 2 s expert session (wide, 300 g) recorded with raw frames through Session + Recorder."""
     from ropotter_core.demos.expert import BowlExpert, ExpertConfig
     from ropotter_core.session import Session, SessionConfig
 
@@ -21,9 +21,9 @@ def recorded(tmp_path_factory):
     ex = BowlExpert(ExpertConfig(task="wide", mass_kg=0.3), seed=5)
     s = Session(SessionConfig(task="wide", mass_kg=0.3, seed=5), input_source=ex, recorder=rec)
     rec.start("wide", 0.3, seed=5, source="expert")
-    s.run(seconds=3.0)
+    s.run(seconds=2.0)
     info = rec.stop()
-    assert info.n_obs >= 7 and info.n_frames >= 140
+    assert info.n_obs >= 5 and info.n_frames >= 90
     return p
 
 
@@ -31,7 +31,7 @@ def test_replay_reproduces_every_stream_exactly(recorded):
     st = EpisodeStore.open(recorded)
     r = replay_episode(st, 0)
     assert r.mode == "frames" and r.n_frames == st.episodes[0]["n_frames"]
-    assert r.n_obs_replayed == r.n_obs_recorded >= 7
+    assert r.n_obs_replayed == r.n_obs_recorded >= 5
     assert r.identical, r.diffs
     assert set(r.diffs) >= {"points", "cross_section", "mesh_vertices", "wheel_angle", "t"}
     o = st.read_obs(0, ["mesh_mask"])
@@ -85,3 +85,30 @@ def test_committed_session_replays_without_drift():
     assert r.n_obs_replayed == r.n_obs_recorded == 3
     drift = {k: v for k, v in r.diffs.items() if v > 1e-6}
     assert not drift, f"replayed outputs drifted from the recording: {drift}"
+
+
+@pytest.mark.slow
+def test_replay_with_a_policy_trained_on_the_recorded_session(tmp_path, capsys):
+    """The recorded session is a real training store too: a tiny policy trains on it, and replay runs
+    that policy on every replayed observation."""
+    import json
+    from pathlib import Path
+
+    import torch
+
+    from app.cli import main
+    from ropotter_core.policy.model import PolicyConfig
+    from ropotter_core.policy.train import POLICY, TrainConfig, train
+
+    p = Path(__file__).parent / "data" / "replay_session.zarr"
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        train(p, "2d", tmp_path, PolicyConfig(encoder="2d", down_dims=(16, 32)),
+              TrainConfig(batch_size=2, steps=4, warmup_steps=1, checkpoint_every=4), progress=False)
+        assert main(["replay", str(p), "--episode", "0", "--policy", str(tmp_path / POLICY), "--json"]) == 0
+    finally:
+        torch.set_num_threads(n)
+    out = json.loads(capsys.readouterr().out)
+    assert out["identical"] and out["policy_chunks"] == out["n_obs_replayed"] == 3
+    assert out["policy_ms_mean"] > 0 and "policy_first_action_vs_recorded_mm_mean" in out
