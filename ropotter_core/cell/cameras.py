@@ -238,6 +238,25 @@ class _CameraRays:
         H, W = self.cam.height, self.cam.width
         return per_pixel.reshape(H, W, -1)[v0:v1, u0:u1].reshape(-1, per_pixel.shape[1])
 
+    def near_segment(self, box: tuple[int, int, int, int], a: np.ndarray, b: np.ndarray, rho: float) -> np.ndarray:
+        """Pixels of ``box`` within the image-space reach of a capsule (segment ab, radius rho)."""
+        T = self.cam.T_W_C
+        pc = (np.stack([a, b]) - T[:3, 3]) @ T[:3, :3]
+        z_near = pc[:, 2].min() - rho
+        if z_near <= 1e-3:
+            return self.box_pixels(box)
+        uv = np.column_stack([self.K.fx * pc[:, 0] / pc[:, 2] + self.K.cx, self.K.fy * pc[:, 1] / pc[:, 2] + self.K.cy])
+        reach = self.K.fx * rho / z_near + 1.5
+        v0, v1, u0, u1 = box
+        vv, uu = np.mgrid[v0:v1, u0:u1]
+        pu, pv = uu.ravel() - uv[0, 0], vv.ravel() - uv[0, 1]
+        su, sv = uv[1] - uv[0]
+        L2 = su * su + sv * sv
+        t = np.clip((pu * su + pv * sv) / L2, 0.0, 1.0) if L2 > 1e-12 else np.zeros(len(pu))
+        du, dv = pu - t * su, pv - t * sv
+        keep = du * du + dv * dv <= reach * reach
+        return (vv.ravel()[keep] * self.cam.width + uu.ravel()[keep]).astype(np.int64)
+
     def box_pixels(self, box: tuple[int, int, int, int]) -> np.ndarray:
         """Flat pixel indices of an image rectangle."""
         v0, v1, u0, u1 = box
@@ -477,10 +496,10 @@ class SimCameras:
             for i in sel:
                 cr = self._rays[i]
                 boxes[i].append(cr.box(box))
-                p = cr.box_pixels(boxes[i][-1])
+                p = cr.near_segment(boxes[i][-1], a, b, rho)
                 if len(p) == 0:
                     continue
-                tt, nn = ray_capsule(cr.origin, cr.rect(cr.dirs, boxes[i][-1]), a, b, rho)
+                tt, nn = ray_capsule(cr.origin, cr.dirs[p], a, b, rho)
                 closer = tt < depth[i][p]
                 q = p[closer]
                 depth[i][q] = tt[closer]
