@@ -82,7 +82,7 @@ def test_checkpoint_holds_what_a_run_needs(trained, store):
 
 def test_policy_act_returns_a_timed_chunk(trained, store):
     _, out = trained
-    pol = DiffusionPolicy.from_checkpoint(out / POLICY, encoder="2d", seed=0)
+    pol = DiffusionPolicy.from_checkpoint(out, encoder="2d", seed=0)  # a train --out folder reads policy.pt
     assert isinstance(pol, Policy)
     obs = _obs(store)
     chunk = pol.act(obs, Pose(np.array([0.05, 0.0, 0.03])), t=10.0)

@@ -49,8 +49,11 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
 
 
 def load_checkpoint(path: str | Path, encoder: str | None = None, map_location: str = "cpu") -> dict:
-    """Read and validate a checkpoint dict (weights not yet applied)."""
+    """Read and validate a checkpoint dict (weights not yet applied). ``path`` may be a `ropotter train`
+    output folder: its policy.pt is read."""
     path = Path(path)
+    if path.is_dir() and (path / "policy.pt").is_file():
+        path = path / "policy.pt"
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
