@@ -211,3 +211,42 @@ def test_record_then_stop_puts_an_episode_on_disk(console, pw, tmp_path):
         page.click("#roll-start")
         wait_until(lambda: "unknown checkpoint 'gone.pt'" in page.locator("#message").inner_text(), what="error")
         page.click("#ctl-release")
+
+
+# Headless chromium has no gamepad: this stands in for navigator.getGamepads() only, so the page's own
+# Gamepad API code (standard layout, inverted y, LB dead-man, edge-triggered buttons) runs for real.
+_FAKE_PAD = """
+window.__pad = {id: "Xbox test pad (STANDARD GAMEPAD)", connected: true, index: 0, mapping: "standard",
+  axes: [0, 0, 0, 0], buttons: Array.from({length: 17}, () => ({pressed: false, value: 0}))};
+navigator.getGamepads = () => [window.__pad];
+"""
+
+
+def test_gamepad_stick_with_deadman_moves_finger(console, pw, tmp_path):
+    svc = console["service"]
+    if svc._loop is None:
+        pytest.skip(f"control loop unavailable: {svc.state_dict()['errors']}")
+    with chromium(pw, tmp_path / "profile") as ctx:
+        ctx.add_init_script(_FAKE_PAD)
+        page = _open(ctx, console["url"] + "/?view=none")
+        page.click("#ctl-request")
+        wait_until(lambda: page.evaluate("window.ropotter.role") == "operator", what="control")
+        wait_until(lambda: "Xbox test pad" in page.locator("#gamepad-status").inner_text(), what="pad seen")
+        y0 = float(svc.snapshot().finger_position[1])
+        page.evaluate("window.__pad.axes[1] = -1.0")  # stick pushed forward (browser y is down)
+        page.wait_for_timeout(600)
+        assert abs(float(svc.snapshot().finger_position[1]) - y0) < 1e-4, "moved without the dead-man"
+        page.evaluate("window.__pad.buttons[4] = {pressed: true, value: 1}")  # hold LB
+        wait_until(lambda: float(svc.snapshot().finger_position[1]) > y0 + 0.005, what="finger moved +y")
+        page.evaluate("window.__pad.buttons[4] = {pressed: false, value: 0}")  # let go: the arm holds
+        page.wait_for_timeout(400)
+        y1 = float(svc.snapshot().finger_position[1])
+        page.wait_for_timeout(500)
+        assert abs(float(svc.snapshot().finger_position[1]) - y1) < 1e-4
+        page.evaluate("window.__pad.axes[1] = 0; window.__pad.buttons[8] = {pressed: true, value: 1}")  # Back
+        wait_until(lambda: svc.estopped, what="gamepad e-stop")
+        page.evaluate("window.__pad.buttons[8] = {pressed: false, value: 0}")
+        page.click("#estop-reset")
+        wait_until(lambda: not svc.estopped, what="reset")
+        page.click("#ctl-release")
+        wait_until(lambda: svc.arbiter.status()["operator"] is None, what="released")
