@@ -186,7 +186,8 @@ async function refreshCheckpoints() {
 
 async function init() {
   const h = await fetch("/api/health").then((r) => r.json());
-  $("viser").src = `${location.protocol}//${location.hostname}:${h.viser_port}/`;
+  // ?view=none leaves the 3D view out (a telemetry-only page for a weak machine or a second screen)
+  if (params.get("view") !== "none" && h.viser_port) $("viser").src = `${location.protocol}//${location.hostname}:${h.viser_port}/`;
   $("unavailable").replaceChildren(...h.components.filter((c) => !c.available).map((c) => {
     const li = document.createElement("li"); li.textContent = `${c.name} unavailable: ${c.detail}`; return li;
   }));
