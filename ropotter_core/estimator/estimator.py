@@ -58,8 +58,14 @@ class MeshEstimatorConfig:
     fit_max_dist: float = 0.004  # a boundary vertex this near the observation slides onto it
     fit_cover_dist: float = 0.004  # an observed point farther than this from the mesh is new surface...
     fit_reach: float = 0.015  # ...and pulls its nearest vertex if that is within this
-    fit_weight: float = 100.0  # sliding-constraint penalty (relative to the cotangent weights)
-    memory_weight: float = 10.0  # the same for unseen surface held where it was last seen
+    # Sliding-constraint penalty (relative to the cotangent weights). Algorithm 1 makes the fitted
+    # vertices constraints of ARAPUpdate: at 100 the pull towards M0 dragged the seen surface ~1 mm
+    # off the observation over a session (eval mesh, both bowls); 1e4 holds it to ~0.01 mm, still
+    # free to slide along the surface.
+    fit_weight: float = 1e4
+    # The same for unseen surface held where it was last seen or pushed (plastic clay stays put):
+    # at 10 ARAP pulled the unseen inner bottom of the tall bowl back towards M0 (gt 1.9 mm vs 1.2).
+    memory_weight: float = 1e4
     contact_margin: float = 2e-4  # pushed vertices end this far outside the finger
     contact_passes: int = 2  # push + ARAP rounds per step
     max_iter: int = 10  # ARAP local-global iterations per solve
