@@ -261,16 +261,25 @@ class ViserConsole:
             self.gui["roll_stop"] = g.add_button("Stop rollout")
 
         s = self.service
+
+        def op() -> str | None:
+            # viser has no client identity or token, so its buttons are enabled only on a localhost
+            # bind, where they act for the operator (the 3D view is embedded in the operator's page)
+            return s.arbiter.operator
+
         self._on("estop", lambda ev: s.trigger_estop("viser e-stop"), always=True)
-        self._on("estop_reset", lambda ev: s.reset_estop(None))
-        self._on("rec_start", lambda ev: s.start_recording(None))
-        self._on("rec_stop", lambda ev: s.stop_recording())
-        self._on("rec_discard", lambda ev: s.discard_recording())
-        self._on("label_success", lambda ev: s.label("success"))
-        self._on("label_failure", lambda ev: s.label("failure"))
-        self._on("reset_clay", lambda ev: s.reset_clay(float(self.gui["mass_g"].value) / 1e3, str(self.gui["task"].value)))
-        self._on("roll_start", lambda ev: s.start_rollout(str(self.gui["checkpoint"].value)))
-        self._on("roll_stop", lambda ev: s.stop_rollout())
+        self._on("estop_reset", lambda ev: s.reset_estop(op()))
+        self._on("rec_start", lambda ev: s.start_recording(None, op()))
+        self._on("rec_stop", lambda ev: self._say(s.stop_recording(op()), ev))
+        self._on("rec_discard", lambda ev: s.discard_recording(op()))
+        self._on("label_success", lambda ev: s.label("success", client=op()))
+        self._on("label_failure", lambda ev: s.label("failure", client=op()))
+        self._on(
+            "reset_clay",
+            lambda ev: s.reset_clay(float(self.gui["mass_g"].value) / 1e3, str(self.gui["task"].value), op()),
+        )
+        self._on("roll_start", lambda ev: s.start_rollout(str(self.gui["checkpoint"].value), op()))
+        self._on("roll_stop", lambda ev: s.stop_rollout(op()))
         self._on("ckpt_refresh", lambda ev: self._refresh_checkpoints())
         if not self.controls:
             for k in ("estop_reset", "rec_start", "rec_stop", "rec_discard", "label_success", "label_failure",
@@ -293,6 +302,13 @@ class ViserConsole:
                     event.client.add_notification(self.gui[key].label, msg, color="red", auto_close_seconds=8.0)
 
         self.gui[key].on_click(handler)
+
+    def _say(self, msg: str, event: Any) -> None:
+        """Tell the clicking client how it went (e.g. the episode just saved)."""
+        self.gui["status"].content = msg
+        self._status_hold_until = time.monotonic() + 8.0
+        if event.client is not None:
+            event.client.add_notification("RoPotter", msg, color="green", auto_close_seconds=6.0)
 
     def _refresh_checkpoints(self) -> None:
         names = tuple(c["name"] for c in self.service.checkpoints()) or ("(no checkpoints)",)
