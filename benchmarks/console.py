@@ -5,7 +5,8 @@ One run, one cell service, the console server up (FastAPI + viser) all along:
  - loaded: the same loop while `--watchers` telemetry websockets, as many viser websocket clients
    (the full 3D scene stream a browser tab receives) and 1 operator (teleop at 25 Hz with the dead-man
    held, plus pings) are connected from a separate process, as browsers would be.
-Jitter is p99 |dt - period| of the loop's real tick starts; the ratio is loaded / reference.
+Jitter is p99 |dt - period| of the loop's real tick starts; the ratio is loaded / reference. The client
+process runs on this machine's cores (browsers would not): on 2 cores it is part of the load it measures.
 """
 
 from __future__ import annotations
@@ -189,7 +190,6 @@ def run(args: argparse.Namespace) -> dict:
             res = _jitter(list(ticks), period)
             ls = svc._loop.stats()
             res["overruns"] = ls.overruns - over0
-            res["work_p99_ms"] = ls.work_p99_ms
             res["load_avg"] = os.getloadavg()[0]
             return res, (consoles[0].messages_sent - sent0) if consoles else 0
 
@@ -229,8 +229,6 @@ def run(args: argparse.Namespace) -> dict:
         "overruns": loaded["overruns"],
         "overruns_0_clients": ref["overruns"],
         "jitter_max_ms": loaded.get("jitter_max_ms"),
-        "tick_work_p99_ms": loaded["work_p99_ms"],
-        "tick_work_p99_ms_0_clients": ref["work_p99_ms"],
         # other processes on this machine: a jitter measured at a load above the core count is theirs too
         "load_avg_1min": loaded["load_avg"],
         "cpu_cores": os.cpu_count(),
