@@ -58,7 +58,6 @@ def _torchvision_site() -> Path | None:
 
 def _prepare_torchvision() -> str:
     """Make ``import torchvision`` work for open_clip; returns how ("native", "schemas only")."""
-    global _tv_lib
     if "torchvision" in sys.modules:
         return "native" if _tv_lib is None else "schemas only"
     if importlib.util.find_spec("torchvision") is None:
@@ -69,6 +68,19 @@ def _prepare_torchvision() -> str:
                 f"pip install --no-deps --target {_REPO / '.clip-site'} torchvision==0.28.0"
             )
         sys.path.append(str(site))
+        try:
+            mode = _load_torchvision_ops()
+            import torchvision  # noqa: F401, PLC0415
+        finally:
+            # only this import may see .clip-site: spawned workers inherit sys.path, and a torchvision
+            # found there without the op schemas breaks their `import diffusers`
+            sys.path.remove(str(site))
+        return mode
+    return _load_torchvision_ops()
+
+
+def _load_torchvision_ops() -> str:
+    global _tv_lib
     import torch
 
     spec = importlib.util.find_spec("torchvision")
