@@ -7,7 +7,11 @@ Speed comes from the cell's symmetry, measured in ``ropotter bench cell``:
 - the clay is axisymmetric, so its mesh does not depend on the wheel angle: its Open3D
   ``RaycastingScene`` is rebuilt only when the clay changed, and only the rays inside the projection
   of the clay's bounding cylinder are cast (both cameras in one call);
-- the finger (a capsule) is intersected analytically, only for rays inside its projected box.
+- the background + clay layer (depth, colour, noise sigma, edges) is cached per clay scene, so a
+  frame only copies it, paints the markers and adds the finger;
+- the finger is a rigid capsule mesh built once in its own frame: the rays near its projection are
+  moved into that frame (no scene rebuild when it moves), both cameras in one cast
+  (``ray_capsule`` is the analytic check the tests compare against).
 Nearest hit wins, which gives occlusion by the finger and by the clay's own walls.
 
 Depth noise (``DepthNoise``) follows an active stereo camera: sigma_z = z^2 * subpixel /
@@ -23,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ropotter_core.cell.clay import ClayState
+from ropotter_core.cell.clay import ClayState, revolve
 from ropotter_core.cell.wheel import (
     BACKGROUND_COLOR,
     BACKGROUND_DEPTH_Z,
@@ -238,14 +242,18 @@ class _CameraRays:
         H, W = self.cam.height, self.cam.width
         return per_pixel.reshape(H, W, -1)[v0:v1, u0:u1].reshape(-1, per_pixel.shape[1])
 
-    def near_segment(self, box: tuple[int, int, int, int], a: np.ndarray, b: np.ndarray, rho: float) -> np.ndarray:
+    def near_segment(
+        self, box: tuple[int, int, int, int], a: np.ndarray, b: np.ndarray, rho: float
+    ) -> np.ndarray:
         """Pixels of ``box`` within the image-space reach of a capsule (segment ab, radius rho)."""
         T = self.cam.T_W_C
         pc = (np.stack([a, b]) - T[:3, 3]) @ T[:3, :3]
         z_near = pc[:, 2].min() - rho
         if z_near <= 1e-3:
             return self.box_pixels(box)
-        uv = np.column_stack([self.K.fx * pc[:, 0] / pc[:, 2] + self.K.cx, self.K.fy * pc[:, 1] / pc[:, 2] + self.K.cy])
+        uv = np.column_stack(
+            [self.K.fx * pc[:, 0] / pc[:, 2] + self.K.cx, self.K.fy * pc[:, 1] / pc[:, 2] + self.K.cy]
+        )
         reach = self.K.fx * rho / z_near + 1.5
         v0, v1, u0, u1 = box
         vv, uu = np.mgrid[v0:v1, u0:u1]
@@ -373,6 +381,7 @@ class SimCameras:
         self.scene_builds = 0
         self._layers = None
         self._layers_for = None
+        self._finger_scene = None
         self.nthreads = 1  # small casts: thread start-up costs more than it saves on 2 cores
         rng = np.random.default_rng(seed)
         npix = max(c.width * c.height for c in self.cameras)
@@ -446,7 +455,9 @@ class SimCameras:
             else:
                 valid, sigma, edge = cr.bg_valid, cr.bg_sigma, cr.bg_edge
             marker_ok = depth[cr.marker_px] >= cr.bg_depth[cr.marker_px]  # paint not hidden by clay
-            layers.append((depth, color, valid, sigma, edge, marker_ok))
+            nz = cr.cam.noise
+            dropp = (edge * np.float32(nz.edge_dropout) + np.float32(nz.random_dropout)).astype(np.float32)
+            layers.append((depth, color, valid, sigma, edge, marker_ok, dropp))
         self._layers = layers
 
     def render(
@@ -484,26 +495,8 @@ class SimCameras:
                 if len(hit):
                     _paint(color[i], cr.marker_px[hit], _LUTS[name], cr.marker_shade[hit])
         boxes: dict[int, list[tuple[int, int, int, int]]] = {i: [] for i in sel}
-        if finger_pose is not None:  # the finger: an analytic capsule, nearest hit wins
-            w, x, y, z = finger_pose.quat_wxyz
-            a = finger_pose.position
-            b = a + self.finger.length * np.array(
-                [2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)]
-            )
-            rho = self.finger.radius
-            corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * rho
-            box = np.vstack([a + corners, b + corners])
-            for i in sel:
-                cr = self._rays[i]
-                boxes[i].append(cr.box(box))
-                p = cr.near_segment(boxes[i][-1], a, b, rho)
-                if len(p) == 0:
-                    continue
-                tt, nn = ray_capsule(cr.origin, cr.dirs[p], a, b, rho)
-                closer = tt < depth[i][p]
-                q = p[closer]
-                depth[i][q] = tt[closer]
-                _paint(color[i], q, _LUTS["finger"], _shade(nn[closer], None))
+        if finger_pose is not None:
+            self._draw_finger(finger_pose, sel, depth, color, boxes)
         frames = []
         for i in sel:
             cam = self.cameras[i]
@@ -523,16 +516,90 @@ class SimCameras:
             )
         return frames
 
+    def _finger_mesh_scene(self):
+        """The finger as a static mesh in its own frame F: rays are moved into F instead of the
+        mesh into W, so the scene is built once (a capsule of revolution, area-corrected)."""
+        import open3d as o3d
+
+        if self._finger_scene is None:
+            rho, L = self.finger.radius, self.finger.length
+            ang = np.linspace(0.0, np.pi / 2, 7)
+            tip = np.column_stack([rho * np.sin(ang), -rho * np.cos(ang)])  # from the pole up to the equator
+            top = np.column_stack([rho * np.cos(ang), L + rho * np.sin(ang)])  # from the top edge to the pole
+            chain = np.vstack([tip, top])
+            V, F = revolve(chain, 32, area_correct=True)
+            scene = o3d.t.geometry.RaycastingScene(nthreads=1)
+            scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+            self._finger_scene = scene
+        return self._finger_scene
+
+    def _draw_finger(self, pose: Pose, sel, depth, color, boxes) -> None:
+        """Cast the finger for the pixels near its projection (both cameras in one call); nearest wins."""
+        import open3d as o3d
+
+        w, x, y, z = pose.quat_wxyz
+        R = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+        a = pose.position
+        b = a + self.finger.length * R[:, 2]
+        rho = self.finger.radius
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * rho
+        box = np.vstack([a + corners, b + corners])
+        pix, rays = {}, []
+        for i in sel:
+            cr = self._rays[i]
+            boxes[i].append(cr.box(box))
+            p = cr.near_segment(boxes[i][-1], a, b, rho)
+            if len(p) == 0:
+                continue
+            pix[i] = p
+            r = np.empty((len(p), 6), dtype=np.float32)
+            r[:, :3] = (cr.origin - a) @ R  # R^T (o - a)
+            r[:, 3:] = cr.dirs[p] @ R
+            rays.append(r)
+        if not rays:
+            return
+        ans = self._finger_mesh_scene().cast_rays(o3d.core.Tensor(np.concatenate(rays)), nthreads=1)
+        th, nr = ans["t_hit"].numpy(), ans["primitive_normals"].numpy()
+        off = 0
+        for i, p in pix.items():
+            k = len(p)
+            tt, nn = th[off : off + k], nr[off : off + k]
+            off += k
+            closer = np.isfinite(tt) & (tt < depth[i][p])
+            q = p[closer]
+            depth[i][q] = tt[closer]
+            _paint(color[i], q, _LUTS["finger"], _shade(nn[closer] @ R.T, None))
+
     @staticmethod
-    def _fields(cr, z, boxes, valid0, sigma0, edge0):
-        """Validity, noise sigma and depth edges: the given base, recomputed inside ``boxes``."""
+    def _fields(cr, z, boxes, valid0, sigma0, edge0, region=None):
+        """Validity, noise sigma and depth edges: the given base, recomputed inside ``boxes``.
+
+        With ``region`` (v0, v1, u0, u1) only that window is worked on and returned, as 2D arrays.
+        """
         cam = cr.cam
         H, W = cam.height, cam.width
         nz = cam.noise
-        valid = valid0.copy()
-        sigma = sigma0.copy()
-        edge = edge0.copy()
-        img = z.reshape(H, W)
+        if region is not None:
+            r0, r1, c0, c1 = region
+            valid = valid0.reshape(H, W)[r0:r1, c0:c1].copy()
+            sigma = sigma0.reshape(H, W)[r0:r1, c0:c1].copy()
+            edge = edge0.reshape(H, W)[r0:r1, c0:c1].copy()
+            img = z.reshape(H, W)[r0:r1, c0:c1]
+            h, w = r1 - r0, c1 - c0
+            boxes = [(v0 - r0, v1 - r0, u0 - c0, u1 - c0) for v0, v1, u0, u1 in boxes]
+            H, W = h, w
+            valid, sigma, edge = valid.ravel(), sigma.ravel(), edge.ravel()
+        else:
+            valid = valid0.copy()
+            sigma = sigma0.copy()
+            edge = edge0.copy()
+            img = z.reshape(H, W)
         vimg = valid.reshape(H, W)
         for v0, v1, u0, u1 in boxes:
             if v1 <= v0 or u1 <= u0:
@@ -545,35 +612,57 @@ class SimCameras:
             a0, a1, b0, b1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
             grown = np.where(vimg[a0:a1, b0:b1], img[a0:a1, b0:b1], 0.0)
             edge.reshape(H, W)[a0:a1, b0:b1] = _edges(grown, nz.edge_jump_m)
+        if region is not None:
+            return valid.reshape(H, W), sigma.reshape(H, W), edge.reshape(H, W)
         return valid, sigma, edge
 
     def _finish_depth(self, i: int, z: np.ndarray, boxes: list[tuple[int, int, int, int]]) -> np.ndarray:
         """Noise, dropout, range limits and quantisation to uint16 units of ``depth_scale``.
 
-        Only the finger's rectangle differs from the cached background + clay layer, so validity,
-        sigma and edges are recomputed there and copied from the layer elsewhere.
+        The whole image takes validity, sigma and dropout odds from the cached background + clay
+        layer; only the finger's rectangles are recomputed and patched in.
         """
         cr = self._rays[i]
         cam = cr.cam
-        n = cam.height * cam.width
+        H, W = cam.height, cam.width
+        n = H * W
         nz = cam.noise
-        _, _, valid0, sigma0, edge0, _ = self._layers[i]
-        valid, sigma, edge = self._fields(cr, z, boxes, valid0, sigma0, edge0)
+        _, _, valid0, sigma0, edge0, _, dropp0 = self._layers[i]
         q = np.empty(n, dtype=np.float32)
         if nz.enabled:
-            off = int(self._rng.integers(0, len(self._bank_n) - n))
-            np.multiply(sigma, self._bank_n[off : off + n], out=q)
+            off_n = int(self._rng.integers(0, len(self._bank_n) - n))
+            off_u = int(self._rng.integers(0, len(self._bank_u) - n))
+            noise = self._bank_n[off_n : off_n + n]
+            u = self._bank_u[off_u : off_u + n]
+            np.multiply(sigma0, noise, out=q)
             q += z
-            off = int(self._rng.integers(0, len(self._bank_u) - n))
-            u = self._bank_u[off : off + n]
-            edge &= u < nz.edge_dropout
-            edge |= u > 1.0 - nz.random_dropout
-            valid &= ~edge
+            keep = u >= dropp0
+            keep &= valid0
         else:
             q[:] = z
+            keep = valid0.copy()
+        for box in boxes:
+            v0, v1, u0, u1 = box
+            if v1 <= v0 or u1 <= u0:
+                continue
+            # the finger's rectangle, grown by a pixel for the edges around it
+            a0, a1, b0, b1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
+            g = (a0, a1, b0, b1)
+            valid, sigma, edge = self._fields(cr, z, [box], valid0, sigma0, edge0, region=g)
+            zi = z.reshape(H, W)[a0:a1, b0:b1]
+            if nz.enabled:
+                ni = noise.reshape(H, W)[a0:a1, b0:b1]
+                ui = u.reshape(H, W)[a0:a1, b0:b1]
+                qi = zi + sigma * ni
+                drop = (edge & (ui < nz.edge_dropout)) | (ui > 1.0 - nz.random_dropout)
+                ki = valid & ~drop
+            else:
+                qi, ki = zi, valid
+            q.reshape(H, W)[a0:a1, b0:b1] = qi
+            keep.reshape(H, W)[a0:a1, b0:b1] = ki
         q *= 1.0 / cam.depth_scale
         q += 0.5
         np.clip(q, 1, 65535, out=q)
         out = q.astype(np.uint16)
-        out[~valid] = 0
+        out[~keep] = 0
         return out.reshape(cam.height, cam.width)
