@@ -84,7 +84,8 @@ def test_committed_session_replays_without_drift():
     assert r.mode == "frames" and r.n_frames == 58
     assert r.n_obs_replayed == r.n_obs_recorded == 3
     drift = {k: v for k, v in r.diffs.items() if v > 1e-6}
-    assert not drift, f"replayed outputs drifted from the recording: {drift}"
+    assert not drift, (f"replayed outputs drifted from the recording: {drift}; if the change is intended, "
+                       "re-record with `python3 tests/data/make_replay_session.py`")
 
 
 @pytest.mark.slow
