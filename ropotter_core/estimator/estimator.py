@@ -59,12 +59,13 @@ class MeshEstimatorConfig:
     fit_cover_dist: float = 0.004  # an observed point farther than this from the mesh is new surface...
     fit_reach: float = 0.015  # ...and pulls its nearest vertex if that is within this
     # Sliding-constraint penalty (relative to the cotangent weights). Algorithm 1 makes the fitted
-    # vertices constraints of ARAPUpdate: at 100 the pull towards M0 dragged the seen surface ~1 mm
-    # off the observation over a session (eval mesh, both bowls); 1e4 holds it to ~0.01 mm, still
-    # free to slide along the surface.
+    # vertices constraints of ARAPUpdate, so they are held stiffly (still free to slide along the
+    # surface): 1e4 instead of 100 lowered proposed cs/fp on both 60 s cell bowls on average
+    # (wide 1.88/1.62 -> 1.79/1.43 mm; tall 1.40/1.17 -> 1.45/1.16 mm).
     fit_weight: float = 1e4
     # The same for unseen surface held where it was last seen or pushed (plastic clay stays put):
-    # at 10 ARAP pulled the unseen inner bottom of the tall bowl back towards M0 (gt 1.9 mm vs 1.2).
+    # weaker, ARAP pulls the unseen inner bottom of the tall bowl back towards M0 (ground-truth
+    # source, 30 s tall: gt 1.9 mm at 1e3 vs 1.2 mm at 1e4).
     memory_weight: float = 1e4
     contact_margin: float = 2e-4  # pushed vertices end this far outside the finger
     contact_passes: int = 2  # push + ARAP rounds per step
