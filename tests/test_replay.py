@@ -113,3 +113,20 @@ def test_replay_with_a_policy_trained_on_the_recorded_session(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["identical"] and out["policy_chunks"] == out["n_obs_replayed"] == 3
     assert out["policy_ms_mean"] > 0 and "policy_first_action_vs_recorded_mm_mean" in out
+
+
+def test_replay_all_episodes_on_two_processes(tmp_path, capsys):
+    import json
+    from pathlib import Path
+
+    from app.cli import main
+
+    src = EpisodeStore.open(Path(__file__).parent / "data" / "replay_session.zarr")
+    dst = EpisodeStore.create(tmp_path / "two.zarr")
+    dst.import_episode(src, 0)
+    dst.import_episode(src, 0)
+    assert main(["replay", str(tmp_path / "two.zarr"), "--workers", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["identical"] and [e["episode"] for e in out["episodes"]] == [0, 1]
+    assert main(["replay", str(tmp_path / "two.zarr"), "--episode", "5"]) == 2  # a clear error, no work
+    assert "out of range" in capsys.readouterr().err

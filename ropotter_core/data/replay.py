@@ -225,3 +225,48 @@ def _angle_diff(angle: float | None, ticks: dict[str, np.ndarray], tick: int) ->
     if angle is None or not valid:
         return 0.0 if (angle is None) == (not valid) else float("inf")
     return abs(float(np.float32(angle)) - float(ticks["wheel_angle"][tick]))
+
+
+def _replay_one(args: tuple) -> dict:
+    path, k, policy_path, estimator = args
+    policy = None
+    if policy_path:
+        from ropotter_core.policy.inference import DiffusionPolicy
+
+        policy = DiffusionPolicy.from_checkpoint(policy_path, seed=0)
+    return replay_episode(EpisodeStore.open(path, "r"), k, policy=policy, estimator=estimator).as_dict()
+
+
+def replay_store(path, episodes: list[int] | None = None, policy_path: str | None = None, estimator: bool = True,
+                 workers: int = 1, progress: bool = False) -> list[dict]:
+    """Replay several episodes, one process per episode at a time on ``workers`` cores (episodes are
+    independent: each starts from a fresh perception and estimator, so the results do not depend on it)."""
+    store = EpisodeStore.open(path, "r")
+    eps = list(range(store.n_episodes)) if episodes is None else list(episodes)
+    for k in eps:
+        store.episode(k)  # ValueError before any work for an index out of range
+    jobs = [(str(path), k, policy_path, estimator) for k in eps]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc="replay", unit="episode")
+    out: dict[int, dict] = {}
+    try:
+        if workers <= 1 or len(jobs) <= 1:
+            for j in jobs:
+                out[j[1]] = _replay_one(j)
+                if bar is not None:
+                    bar.update(1)
+        else:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+                for r in pool.imap_unordered(_replay_one, jobs):
+                    out[r["episode"]] = r
+                    if bar is not None:
+                        bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return [out[k if k >= 0 else k % store.n_episodes] for k in eps]
