@@ -115,6 +115,7 @@ def test_replay_with_a_policy_trained_on_the_recorded_session(tmp_path, capsys):
     assert out["policy_ms_mean"] > 0 and "policy_first_action_vs_recorded_mm_mean" in out
 
 
+@pytest.mark.slow
 def test_replay_all_episodes_on_two_processes(tmp_path, capsys):
     import json
     from pathlib import Path
