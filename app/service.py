@@ -30,9 +30,6 @@ import numpy as np
 
 from app.api_models import check_name
 
-# Where the simulated finger starts: on the axis, well above any lump (m, wheel frame).
-PARK_POSITION = (0.0, 0.0, 0.15)
-
 # The goal bowls of the paper (outer diameter, height), metres.
 TASKS: dict[str, tuple[float, float]] = {"wide": (0.100, 0.060), "tall": (0.070, 0.070)}
 
@@ -334,18 +331,6 @@ class CellService:
         if self.config.start_loop:
             self._loop.start()
 
-    def _park_q(self, kin: Any) -> np.ndarray | None:
-        """Joint angles with the finger parked above the clay (PARK_POSITION, pointing down), so the
-        simulated arm does not start inside the lump; None (the backend's default) if IK fails."""
-        from ropotter_core.robot import READY_Q
-        from ropotter_core.types import Pose
-
-        res = kin.ik(Pose(np.asarray(PARK_POSITION)), q0=READY_Q)
-        if not res.success:
-            self._error(f"park pose unreachable ({PARK_POSITION}); the arm starts at READY_Q")
-            return None
-        return res.q
-
     def _build(self) -> None:
         """Compose cell, robot backend, browser input and control loop (25 Hz, real-time clock)."""
         P = self._pieces
@@ -375,7 +360,8 @@ class CellService:
 
             backend = FrankyBackend(self.config.robot_host, kinematics=kin)
         else:
-            backend = P["robot"]["KinematicSimBackend"](kin, q0=self._park_q(kin))
+            # its default q (robot.READY_Q) has the finger on the axis above the tallest lump
+            backend = P["robot"]["KinematicSimBackend"](kin)
         self._backend = backend
         self._T_W_B = kin.T_W_B.matrix()
         self._browser = P["teleop"]["BrowserInput"]() if self.available("teleop") else None
@@ -545,38 +531,41 @@ class CellService:
         cs = obs.cross_section
         if cs is not None and obs.cross_section_mask is not None:
             cs = cs[np.asarray(obs.cross_section_mask, bool)]
-        mesh = self._update_mesh(obs)
+        # the estimate travels on the observation (mesh_vertices/faces): the recorder and a
+        # mesh-encoder policy read it there, as in a headless Session
+        obs = self._update_mesh(obs)
         with self._lock:
             self._observations += 1
             sc = replace(self._scene, obs_version=self._scene.obs_version + 1, points=obs.points, cross_section=cs)
-            if mesh is not None:
-                sc = replace(sc, mesh_version=sc.mesh_version + 1, mesh_vertices=mesh[0], mesh_faces=mesh[1])
+            if obs.mesh_vertices is not None:
+                sc = replace(sc, mesh_version=sc.mesh_version + 1, mesh_vertices=obs.mesh_vertices,
+                             mesh_faces=obs.mesh_faces)
             self._scene = sc
             self._last_obs = obs
-        if mesh is not None:  # the recorder and the mesh policy read the estimate from the observation
-            obs = replace(obs, mesh_vertices=mesh[0], mesh_faces=mesh[1])
         if self._rollout["active"]:
             self._act(obs)
         self._notify()
         return obs
 
-    def _update_mesh(self, obs: Any) -> tuple[np.ndarray, np.ndarray] | None:
-        """RoPotter-Mesh: M0 from the first observation's section, then one step per observation."""
+    def _update_mesh(self, obs: Any) -> Any:
+        """RoPotter-Mesh on the observation's dense cross-section (app.mesh_tracking): M0 from the first
+        usable section, then one step per observation; returns the observation with the mesh attached."""
         if not self.available("estimator") or obs.cross_section is None:
-            return None
-        slab = self._pieces["perception"]["slab_points"](obs.points)[0]
+            return obs
         if self._estimator is None:
-            try:
-                self._estimator = self._pieces["estimator"]["MeshEstimator"](slab, finger=self._finger, t=obs.t)
-            except ValueError as e:  # too few points yet (e.g. the first turn): try the next one
-                self._error(f"mesh init: {e}")
-                return None
-            est = self._estimator.estimate
-        else:
-            est = self._estimator.step(slab, obs.finger_pose, obs.t)
-            if not est.ok:
-                self._error(f"mesh step: {', '.join(est.flags)}")
-        return est.vertices, est.faces
+            from app.mesh_tracking import SectionMeshTracker
+
+            self._estimator = SectionMeshTracker(self._finger)
+        tracker = self._estimator
+        first = tracker.estimator is None
+        out, est = tracker.update(obs)
+        if est is None:
+            if first and tracker.last_error:  # too few points yet (e.g. the first turn): try the next one
+                self._error(f"mesh init: {tracker.last_error}")
+            return obs
+        if not est.ok:
+            self._error(f"mesh step: {', '.join(est.flags)}")
+        return out
 
     def _act(self, obs: Any) -> None:
         """One policy call on a fresh observation; the chunk's due times are on the loop's clock."""

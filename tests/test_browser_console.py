@@ -1,11 +1,14 @@
 """The console in real headless Chromium (Playwright from pip, Debian's /usr/bin/chromium).
 
-One console server for the module; each test opens fresh browser profiles. Screenshots go to docs/.
+One console server for the module; each test opens fresh browser profiles. Screenshots go to pytest's
+tmp dir; with ROPOTTER_UPDATE_DOCS=1 they are also copied to docs/ (the README's pictures).
 """
 
 from __future__ import annotations
 
 import io
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +24,13 @@ pytestmark = [
 ]
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
+
+
+def _keep_screenshot(src: Path) -> None:
+    """Copy a screenshot to docs/ only on request, so a plain test run leaves the tree clean."""
+    if os.environ.get("ROPOTTER_UPDATE_DOCS") == "1":
+        DOCS.mkdir(exist_ok=True)
+        shutil.copyfile(src, DOCS / src.name)
 
 
 @pytest.fixture(scope="module")
@@ -80,9 +90,10 @@ def test_page_loads_3d_canvas_renders_viser_estop(console, pw, tmp_path):
         shot = page.screenshot(clip=box, timeout=60_000)
         std, colours = _image_stats(shot)
         assert std > 5 and colours > 20, f"3D canvas looks blank (std {std:.1f}, {colours} colours)"
-        DOCS.mkdir(exist_ok=True)
-        page.screenshot(path=str(DOCS / "console.png"))
-        (DOCS / "console_3d.png").write_bytes(shot)
+        page.screenshot(path=str(tmp_path / "console.png"))
+        (tmp_path / "console_3d.png").write_bytes(shot)
+        _keep_screenshot(tmp_path / "console.png")
+        _keep_screenshot(tmp_path / "console_3d.png")
         # unavailable pieces are shown as such on the page, never faked
         unavailable = [c for c in console["service"].component_list() if not c.available]
         text = page.locator("#unavailable").inner_text()

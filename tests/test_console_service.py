@@ -195,3 +195,21 @@ def test_rollout_runs_a_trained_checkpoint_and_refuses_bad_ones(svc, tmp_path, c
     finally:
         svc.stop_rollout("op")
     assert not svc.state_dict()["rollout"]["active"]
+
+
+def test_observations_carry_the_mesh_from_the_dense_cross_section(svc):
+    """What the recorder and a mesh-encoder policy get from the console: the observation with the
+    RoPotter-Mesh attached, estimated from the dense section (far more points than the sparse cloud's slab)."""
+    if not svc.available("estimator") or not svc.available("perception"):
+        pytest.skip("perception or estimator not in this build")
+    from app.mesh_tracking import section_slab
+    from ropotter_core.perception import slab_points
+
+    wait_until(lambda: svc._last_obs is not None and svc._last_obs.mesh_vertices is not None, 120,
+               what="an observation with the mesh attached")
+    obs = svc._last_obs
+    assert obs.mesh_faces is not None and obs.mesh_faces.max() < len(obs.mesh_vertices)
+    assert len(section_slab(obs)) > len(slab_points(obs.points)[0])
+    sc = svc.scene()
+    assert sc.mesh_version >= 1 and sc.mesh_vertices is not None
+    assert not [e for e in svc.state_dict()["errors"] if "no wheel-attached bottom row" in e]

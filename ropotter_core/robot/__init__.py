@@ -1,9 +1,16 @@
 """ropotter_core.robot: FR3 + finger kinematics (pinocchio) and the robot backends (kinematic sim, franky)."""
 
-from ropotter_core.robot.kinematics import READY_Q, FR3Kinematics, IKResult, default_T_W_B, fr3_urdf_path
+from ropotter_core.robot.kinematics import (
+    READY_Q,
+    START_POSITION,
+    FR3Kinematics,
+    IKResult,
+    default_T_W_B,
+    fr3_urdf_path,
+)
 from ropotter_core.robot.sim_backend import KinematicSimBackend
 
-__all__ = ["READY_Q", "FR3Kinematics", "IKResult", "default_T_W_B", "fr3_urdf_path", "KinematicSimBackend",
+__all__ = ["READY_Q", "START_POSITION", "FR3Kinematics", "IKResult", "default_T_W_B", "fr3_urdf_path", "KinematicSimBackend",
            "FrankyBackend", "EmbeddedFrankySim"]
 
 
