@@ -31,6 +31,9 @@ _TASK_PARAMS = {"wide": (0.0045, 0.00325), "tall": (0.0055, 0.0085)}
 # opening radius correction per kg of clay away from the reference mass (m / kg), fitted on the cell
 _OPEN_MASS_SLOPE = {"wide": 0.054, "tall": 0.0}
 _OPEN_MASS_REF = {"wide": 0.324, "tall": 0.30}
+# how much of the style's opening shortfall a task uses: a tall bowl's thick floor leaves a small opening
+# (measured on the cell: a tall bowl opened short of its planned inner wall needs many more passes)
+_OPEN_BACK_SCALE = {"wide": 1.0, "tall": 0.0}
 
 
 @dataclass(frozen=True)
@@ -245,7 +248,7 @@ class BowlExpert:
         self.phases.append("open")
         yield _Move(0.0, zf, st.press_speed)
         # measured on the simulated clay: the opening sets the final diameter, lighter lumps need it wider
-        ri = r_in - rho - st.open_back + _OPEN_MASS_SLOPE[cfg.task] * (_OPEN_MASS_REF[cfg.task] - cfg.mass_kg)
+        ri = r_in - rho - _OPEN_BACK_SCALE[cfg.task] * st.open_back + _OPEN_MASS_SLOPE[cfg.task] * (_OPEN_MASS_REF[cfg.task] - cfg.mass_kg)
         yield _Move(ri, zf, st.press_speed * 1.5)
         yield _Move(ri, m.height + rho + cfg.clearance, st.speed)
         yield _Observe()
