@@ -152,3 +152,21 @@ def test_m0_bad_input_is_a_clear_error():
         build_initial_mesh(cs)
     with pytest.raises(ValueError, match="shape"):
         build_initial_mesh(np.zeros((20, 3)))
+
+
+def test_line_search_inverts_no_triangle_the_plain_step_would(m0):
+    """A deep push (20 mm into a 31 mm block): the plain global step folds a triangle that was
+    positively oriented at the start; with ``no_flip`` none is, and the energy still never increases."""
+    arap = SmoothedArap2D(m0.vertices, m0.faces, lam=0.1)
+    fixed, pos = push_top(m0, depth=0.02)
+    start = m0.vertices.copy()
+    start[fixed] = pos
+    ok0 = triangle_areas(start, m0.faces) > 0
+    none = (np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0))
+    plain = arap.solve_sliding(fixed, pos, *none, max_iter=30, tol=0.0)
+    safe = arap.solve_sliding(fixed, pos, *none, max_iter=30, tol=0.0, no_flip=True)
+    assert (ok0 & (triangle_areas(plain.vertices, m0.faces) <= 0)).sum() >= 1
+    assert not (ok0 & (triangle_areas(safe.vertices, m0.faces) <= 0)).any()
+    assert np.all(np.diff(safe.energies) <= 1e-12 * safe.energies[0])
+    assert safe.energy < safe.energies[0]
+    assert np.allclose(safe.vertices[fixed], pos)

@@ -111,6 +111,13 @@ def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return 0.5 * (ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0])
 
 
+def _signed_area2(z: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Twice the signed triangle areas for complex vertex positions (positive when CCW)."""
+    ab = z[faces[:, 1]] - z[faces[:, 0]]
+    ac = z[faces[:, 2]] - z[faces[:, 0]]
+    return (np.conj(ab) * ac).imag
+
+
 def greedy_colouring(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """Colour the vertices of the graph with edges (i, j) so that no edge joins two equal colours."""
     nbrs: list[list[int]] = [[] for _ in range(n)]
@@ -359,6 +366,7 @@ class SmoothedArap2D:
         max_iter: int = 30,
         tol: float = 1e-5,
         sweeps: int = 1,
+        no_flip: bool = False,
     ) -> ArapSolution:
         """``solve`` plus sliding constraints: vertex k of ``slide_idx`` is held on the line
         n_k . x = d_k by the penalty ``weight_k * (n_k . x_k - d_k)^2`` (``weight`` a scalar or one per
@@ -369,6 +377,11 @@ class SmoothedArap2D:
         penalty mixes the x and z of a vertex, so the global step is a real 2n system (free vertices in
         RCM order, x and z interleaved: banded again), factored once per call. ``energies`` are Eq. 2
         plus the penalty, the objective this solve decreases.
+
+        ``no_flip``: a backtracking line search in the global step. The step from the previous
+        positions is halved (up to 8 times, then not taken) until no triangle that was positively
+        oriented before it inverts. The global objective is a convex quadratic in the positions, so a
+        shortened step towards its minimiser still lowers it and the energy stays non-increasing.
         """
         idx, pos = self._check_fixed(fixed_idx, fixed_pos)
         sidx = np.asarray(slide_idx, dtype=np.int64).ravel()
@@ -435,13 +448,28 @@ class SmoothedArap2D:
         converged = False
         it = 0
         rhs = np.empty(2 * nf)
+        F = self.faces
         while not converged and it < max_iter:
             it += 1
             b = u[free] * M1f + (self._M_fast @ u)[free] - Lzc
             rhs[0::2] = b.real
             rhs[1::2] = b.imag
             X = cho_solve_banded((chol, True), rhs + pen, check_finite=False)
-            z[free] = X[0::2] + 1j * X[1::2]
+            znew = X[0::2] + 1j * X[1::2]
+            if no_flip:
+                ok_before = _signed_area2(z, F) > 0
+                zold = z[free].copy()
+                step = znew - zold
+                alpha = 1.0
+                for _ in range(9):
+                    z[free] = zold + alpha * step
+                    if not np.any(ok_before & (_signed_area2(z, F) <= 0)):
+                        break
+                    alpha = 0.5 * alpha if alpha > 1 / 128 else 0.0
+                else:
+                    z[free] = zold
+            else:
+                z[free] = znew
             dz = z[i] - z[j]
             cc = A_abs @ (dz * we0c)
             u = self._local(cc, u, sweeps)

@@ -73,6 +73,9 @@ class MeshEstimatorConfig:
     tol: float = 1e-4  # ARAP relative energy tolerance
     use_contact: bool = True
     use_arap: bool = True
+    soft_anchors: bool = False  # earlier pushes held softly (memory lines), not hard
+    no_flip: bool = False  # backtracking line search in ARAP's global step (no triangle inverts)
+    project_fit: bool = False  # after ARAP, seen vertices projected exactly onto the observed surface
     wheel_z: float = 0.0
     min_points: int = 8  # fewest section points M0 may be built from
     min_fit_points: int = 3  # fewer observed points than this: no fit this step (flagged)
@@ -234,7 +237,7 @@ class MeshEstimator:
             x, pushed = push_out(x, trace, c.contact_margin, movable)
             pushed_any |= pushed
         anchored |= pushed_any
-        hard = anchored | pushed_any | self._bottom
+        hard = (pushed_any if c.soft_anchors else anchored | pushed_any) | self._bottom
         hard[fit.point_idx] = True
 
         # line 17: ARAP against M0
@@ -258,6 +261,7 @@ class MeshEstimator:
                 w = np.concatenate([np.full(int(k.sum()), c.fit_weight), np.full(2 * len(ri), c.memory_weight)])
                 sol = self.arap.solve_sliding(
                     idx, x[idx], si, sn, sd, weight=w, init=x, init_angles=angles, max_iter=c.max_iter, tol=c.tol,
+                    no_flip=c.no_flip,
                 )
                 x, angles = sol.vertices, sol.angles
                 energy, iters = sol.energy, iters + sol.iterations
@@ -269,6 +273,10 @@ class MeshEstimator:
                 pushed_any |= pushed
                 anchored |= pushed
                 hard |= pushed
+            if c.project_fit:
+                k = ~hard[fit.slide_idx]
+                si, sn, so = fit.slide_idx[k], fit.slide_normal[k], fit.slide_offset[k]
+                x[si] += (so - (sn * x[si]).sum(1))[:, None] * sn
         if not np.all(np.isfinite(x)):
             raise ValueError("mesh update produced non-finite vertices")
         inverted = int((triangle_areas(x, self.m0.faces) <= 0).sum())
