@@ -59,6 +59,7 @@ class ServiceConfig:
     start_loop: bool = True
     gil_switch_s: float | None = 0.001  # sys.setswitchinterval for this process (None: leave it)
     record_frames: bool = True  # raw camera frames in each episode (replay runs perception on them)
+    gamepad: bool = False  # also drive from this machine's Xbox controller (hot-plug) and keyboard (pygame)
 
     def __post_init__(self) -> None:
         if self.robot not in ("sim", "franky"):
@@ -256,6 +257,7 @@ class CellService:
         self._loop: Any = None
         self._backend: Any = None
         self._browser: Any = None
+        self._input: Any = None  # app.local_input.ConsoleInput: the browser or the local devices
         self._perception: Any = None
         self._estimator: Any = None
         self._policy: Any = None
@@ -365,8 +367,14 @@ class CellService:
         self._backend = backend
         self._T_W_B = kin.T_W_B.matrix()
         self._browser = P["teleop"]["BrowserInput"]() if self.available("teleop") else None
+        from app.local_input import ConsoleInput, local_devices
+
+        local = local_devices() if self.config.gamepad and self.available("teleop") else ()
+        if local:
+            self._mark("gamepad", True, "this machine's Xbox controller (hot-plug) and keyboard, as client 'local'")
+        self._input = ConsoleInput(self._browser, self.arbiter, local)
         self._loop = P["control"]["ControlLoop"](
-            backend, cell=self._cell, input_source=self._browser, rate_hz=self.config.control_hz, clock="realtime"
+            backend, cell=self._cell, input_source=self._input, rate_hz=self.config.control_hz, clock="realtime"
         )
         self._loop.on_tick(self._on_tick)
         if self.available("perception"):
@@ -452,7 +460,7 @@ class CellService:
             with self._lock:
                 self._rollout["active"] = False
                 self._policy = None
-            self._loop.set_input(self._browser)
+            self._loop.set_input(self._input)
         for ev in rec.events:
             self._submit(lambda ev=ev: self._handle_event(ev))
         has_frames = self._cameras is not None or (ct is not None and bool(ct.frames))
@@ -961,7 +969,7 @@ class CellService:
             self._policy = None
         if self._loop is not None:
             self._loop.clear_chunk()
-            self._loop.set_input(self._browser)
+            self._loop.set_input(self._input)
         self._notify()
 
     # ----------------------------------------------------------------- sessions & checkpoints

@@ -25,6 +25,7 @@ DEFAULTS = {
     "token": None,
     "task": "wide",
     "mass_kg": 0.30,
+    "gamepad": False,
 }
 
 
@@ -47,6 +48,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", choices=("wide", "tall"), default=None, help="goal bowl (default wide)")
     p.add_argument("--mass-kg", type=float, default=None, help="clay mass in kg (default 0.30)")
     p.add_argument("--config", default=None, help="JSON file with any of these options")
+    p.add_argument(
+        "--gamepad", action="store_true", default=None,
+        help="also teleoperate from this machine's Xbox controller (hot-plug) and keyboard, as operator 'local'",
+    )
     p.add_argument(
         "--token", default=None, help="API token (required beyond localhost; printed if generated)"
     )
@@ -103,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoints_dir=Path(o["checkpoints"]),
         task=o["task"],
         mass_kg=float(o["mass_kg"]),
+        gamepad=bool(o["gamepad"]),
     )
     local = is_local(o["host"])
     token = o["token"]
