@@ -20,13 +20,20 @@ One ``step`` is lines 7-17 of Algorithm 1 on the current cross-section observati
 Constraints. The wheel-attached bottom row is always fixed. The fit (``fit``) gives two kinds: a seen
 boundary vertex slides on the observed surface's tangent line (a stiff penalty, ``fit_weight``), and
 a vertex pulled towards surface the mesh has not reached yet (a rising rim) is a point constraint.
-Clay is plastic: where the finger pushed it is where it stays until pushed again or seen, so a vertex
-once moved by contact stays a hard constraint at its latest position (``anchors``: the memory of
-carving the cameras may not see). Surface that is neither seen nor touched now is held softly where
-it was last seen or pushed (``memory_weight``, two crossing sliding lines), so ARAP can still move it
-with its neighbours. ARAP places everything else (the interior) as rigidly as possible with respect to
-M0. After the solve, free vertices that ARAP moved into the finger are pushed out and the solve
-repeats (``contact_passes``).
+Clay is plastic: where the finger pushed it is where it stays until pushed again or seen. Hard
+constraints are only the wheel row, the vertices pushed this step and the growth points; a vertex
+pushed at an earlier step (``anchors``, the memory of carving the cameras may not see) is, like all
+surface that is neither seen nor touched now, held softly where it was last seen or pushed
+(``memory_weight``, two crossing sliding lines; ``soft_anchors=False`` keeps anchors hard, the
+earlier behaviour). Hard anchors forced inversions as the lump's section shrank into a bowl; soft ones
+let ARAP trade a little memory for a valid mesh. ARAP places everything else (the interior) as
+rigidly as possible with respect to M0, with a line search in its global step that never inverts a
+triangle that is valid before the step (``no_flip``). After the solve, free vertices that ARAP moved
+into the finger are pushed out and the solve repeats (``contact_passes``). Finally the vertices that
+see the observation this step are projected exactly onto it (``project_fit``): the sliding penalty
+leaves them a little off, and the w/o-ARAP ablation puts its fitted vertices exactly there too, so
+every row's mesh is read after the same fit. (Algorithm 1 fits before ARAP; with the fitted vertices
+as constraints of ARAPUpdate the projection afterwards only removes the penalty's residual.)
 
 Ablations: ``use_contact=False`` (Table I "Mesh w/o Contact") skips the push; ``use_arap=False``
 ("Mesh w/o ARAP") moves only the fitted vertices (onto the observed surface) and the pushed ones and
@@ -73,9 +80,13 @@ class MeshEstimatorConfig:
     tol: float = 1e-4  # ARAP relative energy tolerance
     use_contact: bool = True
     use_arap: bool = True
-    soft_anchors: bool = False  # earlier pushes held softly (memory lines), not hard
-    no_flip: bool = False  # backtracking line search in ARAP's global step (no triangle inverts)
-    project_fit: bool = False  # after ARAP, seen vertices projected exactly onto the observed surface
+    # Measured together on both 60 s cell bowls (`eval mesh`), proposed cs/fp/gt 1.62/1.30/2.14 ->
+    # 1.14/0.92/1.53 mm; alone: no_flip 1.37/1.11/1.67, soft_anchors 1.57/1.25/1.98, project_fit
+    # 1.68/1.26/2.20 (it helps only with the other two).
+    soft_anchors: bool = True  # a vertex pushed at an earlier step is held softly (memory lines), not hard
+    no_flip: bool = True  # backtracking line search in ARAP's global step: no new inverted triangle
+    project_fit: bool = True  # after ARAP, seen vertices projected exactly onto the observed surface
+    rest_every: int = 0  # plastic rest shape: every this many steps the current mesh becomes ARAP's rest (0: M0 always)
     wheel_z: float = 0.0
     min_points: int = 8  # fewest section points M0 may be built from
     min_fit_points: int = 3  # fewer observed points than this: no fit this step (flagged)
@@ -90,6 +101,8 @@ class MeshEstimatorConfig:
             raise ValueError(f"memory_weight must be >= 0, got {self.memory_weight}")
         if not np.isfinite(self.lam) or self.lam < 0:
             raise ValueError(f"lam must be >= 0, got {self.lam}")
+        if self.rest_every < 0:
+            raise ValueError(f"rest_every must be >= 0, got {self.rest_every}")
         if self.max_iter < 1 or self.contact_passes < 1:
             raise ValueError("max_iter and contact_passes must be >= 1")
 
@@ -283,6 +296,10 @@ class MeshEstimator:
         if inverted:
             flags.append("inverted_triangles")
         self._vertices, self._angles, self._anchored = x, angles, anchored
+        if c.use_arap and c.rest_every and self.steps % c.rest_every == 0 and not inverted:
+            # clay is plastic: what it was deformed into is its new shape at rest
+            self.arap = SmoothedArap2D(x, self.m0.faces, lam=c.lam)
+            self._angles = np.zeros(len(x))
         # memory: the surface vertices constrained this step, where they ended
         now = seen | pushed_any
         mem_pos[now] = x[now]
