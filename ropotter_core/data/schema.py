@@ -1,6 +1,7 @@
 """Episode dataset schema: the contract between the recorder, replay, training and evaluation.
 
-Store: zarr v3 in the DP3 / Diffusion Policy ReplayBuffer layout, so their tooling opens it:
+Store: zarr (format 2, what their zarr-2 code reads) in the DP3 / Diffusion Policy ReplayBuffer
+layout, so their tooling opens it:
 ``data/<key>`` arrays concatenated over episodes along axis 0 and ``meta/episode_ends`` (int64, the
 exclusive end row of each episode). Rows of ``data/`` are control ticks (25 Hz). Observation fields
 hold the latest merged observation at that tick; ``obs_fresh`` marks the ticks where a new one

@@ -1,4 +1,7 @@
-"""The episode store: zarr v3 in the DP3 / Diffusion Policy ReplayBuffer layout plus our streams.
+"""The episode store: zarr (format 2) in the DP3 / Diffusion Policy ReplayBuffer layout plus our streams.
+
+Format 2 on disk because DP3's and Diffusion Policy's ``ReplayBuffer`` run on zarr 2, which cannot read
+format 3; zarr 3 (ours) reads and writes format 2 as well.
 
 See ``schema`` for the layout. This module owns how episodes get in and out safely:
 
@@ -20,7 +23,6 @@ ValueError) naming the file and the key.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
@@ -48,18 +50,18 @@ def _zarr():
 
 
 def _data_compressor():
-    from zarr.codecs import ZstdCodec
+    import numcodecs
 
-    return ZstdCodec(level=3)
+    return numcodecs.Zstd(level=3)
 
 
 def _frame_compressor(kind: str):
-    from zarr.codecs import BloscCodec
+    import numcodecs
 
     # measured on the cell's frames: depth (noisy uint16) 3.1x with bit shuffle (1.8x plain zstd),
     # colour 43x with byte shuffle; both under 1 ms a frame at level 1
-    shuffle = "bitshuffle" if kind == "depth" else "shuffle"
-    return BloscCodec(cname="zstd", clevel=1, shuffle=shuffle)
+    shuffle = numcodecs.Blosc.BITSHUFFLE if kind == "depth" else numcodecs.Blosc.SHUFFLE
+    return numcodecs.Blosc(cname="zstd", clevel=1, shuffle=shuffle)
 
 
 def chunk_rows(shape: tuple[int, ...], target_bytes: int = 1 << 20, itemsize: int = 4) -> int:
@@ -118,7 +120,7 @@ class EpisodeStore:
             else:
                 p.unlink()
         zarr = _zarr()
-        root = zarr.open_group(str(p), mode="w")
+        root = zarr.open_group(str(p), mode="w", zarr_format=2)
         for k, (shape, dtype) in schema.ALL_TICK_KEYS.items():
             _create(root, f"data/{k}", shape, dtype)
         for k, (shape, dtype) in schema.OBS_KEYS.items():
@@ -147,8 +149,8 @@ class EpisodeStore:
             if create and mode == "a":
                 return cls.create(p)
             raise FileNotFoundError(f"dataset {p} does not exist")
-        if not (p / "zarr.json").is_file():
-            raise StoreError(f"{p}: not a zarr v3 store (no {p / 'zarr.json'})")
+        if not ((p / ".zgroup").is_file() or (p / "zarr.json").is_file()):
+            raise StoreError(f"{p}: not a zarr store (no {p / '.zgroup'} or {p / 'zarr.json'})")
         zarr = _zarr()
         try:
             root = zarr.open_group(str(p), mode="r" if mode == "r" else "r+")
@@ -165,7 +167,7 @@ class EpisodeStore:
         attrs = dict(self.root.attrs)
         if "schema_version" not in attrs:
             raise StoreError(
-                f"{self.path}: attribute 'schema_version' missing in {self.path / 'zarr.json'}: "
+                f"{self.path}: attribute 'schema_version' missing in the root attributes: "
                 "not a RoPotter episode store (foreign zarr store?)"
             )
         v = attrs["schema_version"]
@@ -429,8 +431,8 @@ class EpisodeStore:
     def _recover_staging(self) -> list[str]:
         sp = self.path / STAGING
         try:
-            meta = json.loads((sp / "zarr.json").read_text()).get("attributes", {}).get("episode", {})
-        except (OSError, ValueError):
+            meta = dict(self.root[STAGING].attrs.get("episode", {}))
+        except Exception:  # unreadable staging attributes: recover the rows without the metadata
             meta = {}
         stage = StagingEpisode.reattach(self)
         if stage is None or stage.committed_rows() == 0:
