@@ -173,7 +173,7 @@ def test_sigkill_mid_episode_loses_at_most_a_second(tmp_path):
     ro = EpisodeStore.open(p, "r")  # read-only: the committed part is intact, the take is in staging
     assert ro.n_episodes == 2 and ro.episode_ends.tolist() == [40, 70]
     st = EpisodeStore.open(p, "a")  # repair: the interrupted take becomes episode 2
-    assert st.n_episodes == 3
+    assert st.n_episodes == 3 and any("interrupted" in n for n in st.repair_notes)
     ep = st.episodes[2]
     assert "interrupted" in ep["flags"] and ep["label"] == "unknown"
     n = st.episode(2).n_ticks

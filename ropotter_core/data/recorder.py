@@ -92,7 +92,7 @@ class Recorder:
         self._stage: StagingEpisode | None = None
         self._meta: dict[str, Any] = {}
         self.last_episode: EpisodeInfo | None = None
-        self.recovered = []  # notes from the repair on open
+        self.recovered = list(self.store.repair_notes)  # e.g. an interrupted take recovered on open
 
     # ------------------------------------------------------------------ state
     @property

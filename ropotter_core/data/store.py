@@ -106,6 +106,7 @@ class EpisodeStore:
         self.path = Path(path)
         self.root = root
         self.writable = writable
+        self.repair_notes: list[str] = []  # what opening for writing repaired or recovered
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -159,7 +160,7 @@ class EpisodeStore:
         store = cls(p, root, mode == "a")
         store._check_header()
         if mode == "a":
-            store.repair()
+            store.repair_notes = store.repair()
         store.validate()
         return store
 
