@@ -82,11 +82,12 @@ class MeshEstimatorConfig:
     use_arap: bool = True
     # Measured together on both 60 s cell bowls (`eval mesh`), proposed cs/fp/gt 1.62/1.30/2.14 ->
     # 1.14/0.92/1.53 mm; alone: no_flip 1.37/1.11/1.67, soft_anchors 1.57/1.25/1.98, project_fit
-    # 1.68/1.26/2.20 (it helps only with the other two).
+    # 1.68/1.26/2.20 (it helps only with the other two); no_flip + soft_anchors without it 1.10/1.08/1.68.
+    # A plastic rest shape (the current mesh becoming ARAP's rest every 8 steps when none is inverted)
+    # was worse with all three (1.24/1.01/1.59 mm) and is not used: the rest shape stays M0.
     soft_anchors: bool = True  # a vertex pushed at an earlier step is held softly (memory lines), not hard
     no_flip: bool = True  # backtracking line search in ARAP's global step: no new inverted triangle
     project_fit: bool = True  # after ARAP, seen vertices projected exactly onto the observed surface
-    rest_every: int = 0  # plastic rest shape: every this many steps the current mesh becomes ARAP's rest (0: M0 always)
     wheel_z: float = 0.0
     min_points: int = 8  # fewest section points M0 may be built from
     min_fit_points: int = 3  # fewer observed points than this: no fit this step (flagged)
@@ -101,8 +102,6 @@ class MeshEstimatorConfig:
             raise ValueError(f"memory_weight must be >= 0, got {self.memory_weight}")
         if not np.isfinite(self.lam) or self.lam < 0:
             raise ValueError(f"lam must be >= 0, got {self.lam}")
-        if self.rest_every < 0:
-            raise ValueError(f"rest_every must be >= 0, got {self.rest_every}")
         if self.max_iter < 1 or self.contact_passes < 1:
             raise ValueError("max_iter and contact_passes must be >= 1")
 
@@ -296,10 +295,6 @@ class MeshEstimator:
         if inverted:
             flags.append("inverted_triangles")
         self._vertices, self._angles, self._anchored = x, angles, anchored
-        if c.use_arap and c.rest_every and self.steps % c.rest_every == 0 and not inverted:
-            # clay is plastic: what it was deformed into is its new shape at rest
-            self.arap = SmoothedArap2D(x, self.m0.faces, lam=c.lam)
-            self._angles = np.zeros(len(x))
         # memory: the surface vertices constrained this step, where they ended
         now = seen | pushed_any
         mem_pos[now] = x[now]
