@@ -549,7 +549,7 @@ class ClayModel:
         zmax = max(p0[:, 2].max(), p1[:, 2].max()) + finger.radius
         # slices that can be carved, plus a band above the clay where deposits must avoid the finger
         k0 = max(int(np.floor(zmin / self.dz)), 0)
-        k1 = min(int(np.ceil(zmax / self.dz)) + 1, self.n_slices, n_used + 24)
+        k1 = min(int(np.ceil(zmax / self.dz)) + 1, self.n_slices)
         if k1 <= k0:
             return
         z = (np.arange(k0, k1) + 0.5) * self.dz
@@ -571,10 +571,19 @@ class ClayModel:
             self.version += 1
             self._settle_corners()
             self._check_slump()
+            self._fall()
             if not self.collapsed:
                 for _ in range(2):
                     if not self._carve(k0, k1):
                         break
+                self._fall()
+
+    def _fall(self) -> None:
+        """Clay over an empty slice (clay pushed over the finger in a pinch) falls onto what is below."""
+        n = self.n_used()
+        full = self.hi[:n] > self.lo[:n]
+        if n and not full.all():
+            self._compact(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool))
 
     def _settle_corners(self, margin: float = 0.001) -> None:
         """A ring pushed off the ring below it sheds clay from its base into the corner under it."""
@@ -710,7 +719,7 @@ class ClayModel:
                 j += 1
                 continue
             if j >= self.n_slices:
-                hi[j - 1] += V  # the model's ceiling: keep the volume
+                self._dump(V)  # the model's ceiling
                 return
             # free part of [r0, r1] in slice j
             # free part of [r0, r1] in slice j; a partial ring climbs along the finger's face
@@ -726,10 +735,9 @@ class ClayModel:
                 # the finger covers the top (or the slice is taken): spread sideways at the top slice;
                 # what cannot go there climbs on (over the finger, in the rare case it blocks everything)
                 V = self._spread(j - 1, V)
-                if V <= 0:
-                    return
-                j += 1
-                continue
+                if V > 0:
+                    self._dump(V)
+                return
             put = min(V, free)
             if side > 0:
                 lo[j], hi[j] = g0, g0 + put
@@ -740,6 +748,24 @@ class ClayModel:
                 lo[j], hi[j] = mid - put / 2, mid + put / 2
             V -= put
             j += 1
+
+    def _dump(self, V: float) -> None:
+        """Clay pinched with nowhere to rise bulges out on the outer faces the finger is not against."""
+        n = max(self.n_used(), 1)
+        lo, hi, fa, fb = self.lo[:n], self.hi[:n], self._fa[:n], self._fb[:n]
+        S_wheel = self.wheel_radius**2
+        free = ~np.isfinite(fa) | (fb <= lo)  # finger absent, or inside the ring
+        room = np.where(free, np.maximum(S_wheel - hi, 0.0), np.maximum(np.minimum(fa, S_wheel) - hi, 0.0))
+        room = np.where(hi > lo, room, 0.0)
+        total = room.sum()
+        if total <= 0:
+            self.hi[n - 1] += V  # nowhere at all: keep the volume
+            return
+        share = room * min(V / total, 1.0)
+        self.hi[:n] += share
+        rest = V - share.sum()
+        if rest > 1e-18:
+            self.hi[int(np.argmax(room))] += rest
 
     def _rim_range(self, r0: float, r1: float, j: int) -> tuple[float, float]:
         """The s-range a rising rim continues with: the ring below, at most ``rim_width`` thick, on the
