@@ -549,7 +549,8 @@ class ClayModel:
         zmax = max(p0[:, 2].max(), p1[:, 2].max()) + finger.radius
         # slices that can be carved, plus a band above the clay where deposits must avoid the finger
         k0 = max(int(np.floor(zmin / self.dz)), 0)
-        k1 = min(int(np.ceil(zmax / self.dz)) + 1, self.n_slices)
+        k_top = min(int(np.ceil(zmax / self.dz)) + 1, self.n_slices)
+        k1 = min(k_top, n_used + 24)  # the sweep is needed up to a band above the clay only
         if k1 <= k0:
             return
         z = (np.arange(k0, k1) + 0.5) * self.dz
@@ -559,7 +560,7 @@ class ClayModel:
         m = c.cut_margin
         fa[k0:k1] = np.where(touched, np.maximum(a - m, 0.0) ** 2, np.inf)
         fb[k0:k1] = np.where(touched, (b + m) ** 2, -np.inf)
-        self._fa, self._fb, self._k0, self._k1 = fa, fb, k0, k1
+        self._fa, self._fb, self._k0, self._k1, self._k_top = fa, fb, k0, k1, k_top
         dr = np.hypot(*b0[:2]) - np.hypot(*a0[:2])
         self._push_dir = -1.0 if dr < -1e-4 else 1.0
         changed = False
@@ -718,8 +719,8 @@ class ClayModel:
                     V -= add - self._spread(j, add)
                 j += 1
                 continue
-            if j >= self.n_slices:
-                self._dump(V)  # the model's ceiling
+            if j >= self.n_slices or self._k1 <= j < self._k_top:
+                self._dump(V)  # the model's ceiling, or above the band where the finger is known
                 return
             # free part of [r0, r1] in slice j
             # free part of [r0, r1] in slice j; a partial ring climbs along the finger's face
