@@ -355,11 +355,13 @@ class _FrameWriter:
         self.thread.start()
 
     def put(self, camera: str, block: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
-        """Queue a block; waits while more than one flush is still in flight, so frames are never more
-        than one flush period behind the ticks (what a crash can lose stays bounded)."""
+        """Queue a block; waits while the writer is too far behind, so frames are never more than about
+        a second behind the ticks (what a crash can lose stays bounded; a machine too slow to compress
+        them in real time slows the loop, and the episode's rate flag shows it)."""
         if self.error is not None:
             raise RuntimeError(f"frame writer failed: {self.error}") from self.error
-        while self.q.unfinished_tasks > 2 and self.thread.is_alive():
+        # two 8-frame chunks per camera in flight (0.64 s at 25 Hz) plus one being buffered: under 1 s
+        while self.q.unfinished_tasks > 4 and self.thread.is_alive():
             time.sleep(0.001)
         self.q.put((camera, block, attrs))
 
