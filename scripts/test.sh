@@ -4,5 +4,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --dev
 export SDL_VIDEODRIVER=dummy OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
-if [ "${1:-}" = "--all" ]; then shift; exec python3 -m pytest -q -m "" "$@"; fi
-exec python3 -m pytest -q "$@"
+if [ "${1:-}" = "--all" ]; then shift; exec "${PYTHON:-python3}" -m pytest -q -m "" "$@"; fi
+exec "${PYTHON:-python3}" -m pytest -q "$@"
