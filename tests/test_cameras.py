@@ -194,3 +194,19 @@ def test_clay_scene_is_reused_until_the_clay_changes(opened_clay):
     m = ClayModel(ClayConfig(mass_kg=0.25), 0.15)
     cams.render(m.state(), 0.0, None, 0.2)
     assert cams.scene_builds == 2
+
+
+def test_finger_mesh_matches_the_analytic_capsule(exact_cams, opened_clay):
+    from scipy.spatial.transform import Rotation
+
+    from ropotter_core.cell.cameras import ray_capsule
+
+    pose = Pose.from_rotation(np.array([0.02, 0.01, 0.06]), Rotation.from_euler("xy", [0.3, -0.4]))
+    frames = exact_cams.render(opened_clay, 0.0, pose, t=0.0)
+    a, b = FINGER.segment(pose)
+    for fr, cr in zip(frames, exact_cams._rays, strict=True):
+        t, _ = ray_capsule(cr.origin, cr.dirs, a, b, FINGER.radius)
+        d = fr.depth.ravel() * fr.depth_scale
+        on = np.isfinite(t) & (d > 0) & (np.abs(d - t) < 0.01)
+        assert on.sum() > 200
+        assert np.median(np.abs(d[on] - t[on])) < 1e-4  # 32-gon, area corrected, 0.1 mm depth units
