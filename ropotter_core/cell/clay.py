@@ -20,8 +20,9 @@ radius w(u) = sqrt(rho^2 - (z - c_z(u))^2). Swept around the axis, slice k loses
     b_k = max_u (|q(u)| + w(u)),   a_k = max(0, min_u (|q(u)| - w(u))),
 
 over the u where |z_k - c_z(u)| <= rho, and over the sub-poses of the motion (straight-line sub-steps
-of at most ``substep`` metres). The extrema are found by sampling u and refining around the best
-sample (accurate to ~1 um); a safety margin ``cut_margin`` is added.
+of at most ``substep`` metres). A vertical finger has the closed form b = |q| + w_max. Otherwise the
+extrema are sampled in theta, z_k - c_z(u) = -rho sin(theta) (so w = rho cos(theta) is smooth), then
+refined around the best sample with a parabola: good to ~15 um, covered by ``cut_margin`` (20 um).
 
 Where the displaced clay goes
 -----------------------------
@@ -40,10 +41,14 @@ the ring below it, then new rings of that width in slices T+1, T+2, ..., never i
 s_out <= R_wheel^2; what a cap refuses flows up. Every transfer moves s-length between slices of
 equal dz, so V is conserved to rounding.
 
+A slice the finger sweeps completely is pushed along as a ring just past the finger. Clay pinched
+with nowhere to rise (the finger over the top) bulges out on outer faces the finger is not against.
+
 Gravity and failure
 -------------------
 Empty slices under clay are squeezed out (clay above falls onto what is below; nothing is ever
-below z = 0 and slice 0 always rests on the wheel). A wall fails (slumps) where its thickness t_k is
+below z = 0 and slice 0 always rests on the wheel). A ring pushed off the ring under it sheds clay
+from its base into the corner (the floor spreads under a wall pushed outward). A wall fails (slumps) where its thickness t_k is
 below (height of wall above it) / lambda or below t_min, or where a ring no longer overlaps the ring
 under it: everything above the failing slice folds down onto it as a thick roll (a ring 3x wider
 centred on it) and ``collapsed`` becomes True.
