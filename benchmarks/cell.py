@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> dict:
     cams.render(state, 0.0, poses[half], 0.0)
     t_changed, t_cached, c_changed = [], [], []
     for k in tqdm(range(args.frames), desc="cameras", leave=False):
-        cams._scene_key = cams._scene_mesh = None  # as if the clay had just changed: rebuild its scene
+        cams._scene_key = None  # as if the clay had just changed: rebuild its scene
         t0, c0 = time.perf_counter(), time.process_time()
         cams.render(state, 0.1 * k, poses[half], 0.0)
         t_changed.append(time.perf_counter() - t0)

@@ -210,29 +210,3 @@ def test_finger_mesh_matches_the_analytic_capsule(exact_cams, opened_clay):
         on = np.isfinite(t) & (d > 0) & (np.abs(d - t) < 0.01)
         assert on.sum() > 200
         assert np.median(np.abs(d[on] - t[on])) < 1e-4  # 32-gon, area corrected, 0.1 mm depth units
-
-
-def test_cylinder_cull_keeps_every_pixel_where_the_clay_shows(opened_clay):
-    """Casting only the rays that enter the clay's bounding cylinder loses no visible clay hit."""
-    import open3d as o3d
-
-    cams = SimCameras(default_cameras(noise=DepthNoise(enabled=False)))
-    cams.render(opened_clay, 0.0, None, 0.0)
-    for cr in cams._rays:
-        full = cams._scene.cast_rays(o3d.core.Tensor(cr.rays32))["t_hit"].numpy()
-        shows = np.flatnonzero(np.isfinite(full) & (full < cr.bg_depth))
-        kept = cr.cylinder_pixels((0, cr.cam.height, 0, cr.cam.width), *cams._clay_cyl)
-        assert len(shows) > 500
-        assert np.isin(shows, kept).all()
-        assert len(kept) < 0.5 * cr.cam.width * cr.cam.height  # it does cull
-    # a ray straight down the axis enters the cylinder; one beside it does not
-    cr = cams._rays[0]
-    cr2 = type(cr).__new__(type(cr))
-    cr2.cam = cr.cam
-    cr2.dirs = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
-    cr2.bg_depth = np.full(2, 0.3, dtype=np.float32)
-    cr2.box_pixels = lambda box: np.arange(2)
-    cr2.origin = np.array([0.0, 0.0, 0.3])
-    assert list(cr2.cylinder_pixels(None, 0.05, 0.0, 0.06)) == [0, 1]
-    cr2.origin = np.array([0.2, 0.0, 0.3])
-    assert list(cr2.cylinder_pixels(None, 0.05, 0.0, 0.06)) == []

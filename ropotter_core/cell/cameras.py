@@ -265,29 +265,6 @@ class _CameraRays:
         keep = du * du + dv * dv <= reach * reach
         return (vv.ravel()[keep] * self.cam.width + uu.ravel()[keep]).astype(np.int64)
 
-    def cylinder_pixels(
-        self, box: tuple[int, int, int, int], radius: float, z0: float, z1: float
-    ) -> np.ndarray:
-        """Pixels of ``box`` whose ray enters the upright cylinder (axis = W z) nearer than the
-        background: only these can show anything of what lies inside it."""
-        p = self.box_pixels(box)
-        o, d = self.origin, self.dirs[p]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            a = d[:, 0] ** 2 + d[:, 1] ** 2
-            b = o[0] * d[:, 0] + o[1] * d[:, 1]
-            c = o[0] ** 2 + o[1] ** 2 - radius**2
-            disc = np.sqrt(np.maximum(b * b - a * c, 0.0))
-            t_in, t_out = (-b - disc) / a, (-b + disc) / a
-            vertical = a <= 1e-15  # along the axis: inside the cylinder all the way, or never
-            t_in = np.where(vertical, np.where(c <= 0, -np.inf, np.inf), t_in)
-            t_out = np.where(vertical, np.where(c <= 0, np.inf, -np.inf), t_out)
-            hz0, hz1 = (z0 - o[2]) / d[:, 2], (z1 - o[2]) / d[:, 2]
-        side = (b * b - a * c >= 0) | vertical
-        t_in = np.maximum(t_in, np.minimum(hz0, hz1))
-        t_out = np.minimum(t_out, np.maximum(hz0, hz1))
-        keep = side & (t_in <= t_out) & (t_out > 0) & (t_in <= self.bg_depth[p] + 1e-3)
-        return p[keep]
-
     def box_pixels(self, box: tuple[int, int, int, int]) -> np.ndarray:
         """Flat pixel indices of an image rectangle."""
         v0, v1, u0, u1 = box
@@ -401,8 +378,6 @@ class SimCameras:
         self._scene = None
         self._scene_key: np.ndarray | None = None
         self._clay_box: np.ndarray | None = None
-        self._scene_mesh: tuple[np.ndarray, np.ndarray] | None = None
-        self._clay_cyl = (0.0, 0.0, 0.0)  # radius, z_min, z_max of the clay mesh's bounding cylinder
         self.scene_builds = 0
         self._layers = None
         self._layers_for = None
@@ -429,28 +404,13 @@ class SimCameras:
             return self._scene
         self._scene_key = prof.copy()
         if len(clay.profile) == 0:
-            self._scene, self._clay_box, self._scene_mesh = None, None, None
+            self._scene, self._clay_box = None, None
             return None
         V, F = clay.mesh(n_around=self.clay_segments, tolerance=self.clay_tolerance)
-        V32 = V.astype(np.float32)
-        mesh = self._scene_mesh
-        if self._scene is not None and mesh is not None and np.array_equal(mesh[0], V32) and np.array_equal(
-            mesh[1], F
-        ):
-            return self._scene  # the simplified mesh came out the same: the cached frames are exact
         scene = o3d.t.geometry.RaycastingScene(nthreads=2)
-        scene.add_triangles(o3d.core.Tensor(V32), o3d.core.Tensor(F.astype(np.uint32)))
+        scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
         self._scene = scene
-        self._scene_mesh = (V32, F)
         self.scene_builds += 1
-        # the mesh's bounding cylinder (float32 vertices, padded far beyond float32 ray error): rays
-        # that miss it cannot hit the clay and are not cast
-        r32 = np.hypot(V32[:, 0].astype(float), V32[:, 1].astype(float))
-        self._clay_cyl = (
-            float(r32.max()) + 1e-4,
-            float(V32[:, 2].min()) - 1e-4,
-            float(V32[:, 2].max()) + 1e-4,
-        )
         R = float(clay.profile[:, 1].max()) * 1.01 + 1e-4
         H = clay.height + 1e-4
         phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
@@ -471,22 +431,22 @@ class SimCameras:
         boxes = [self._rays[i].box(self._clay_box) if self._scene is not None else None for i in range(n)]
         hits = [None] * n
         if self._scene is not None:
-            pix = [self._rays[i].cylinder_pixels(boxes[i], *self._clay_cyl) for i in range(n)]
-            rays = np.concatenate([self._rays[i].rays32[pix[i]] for i in range(n)])
+            rays = np.concatenate([self._rays[i].rect(self._rays[i].rays32, boxes[i]) for i in range(n)])
             if len(rays):
                 ans = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
                 th, nr = ans["t_hit"].numpy(), ans["primitive_normals"].numpy()
                 off = 0
                 for i in range(n):
-                    k = len(pix[i])
-                    hits[i] = (pix[i], th[off : off + k], nr[off : off + k])
+                    k = (boxes[i][1] - boxes[i][0]) * (boxes[i][3] - boxes[i][2])
+                    hits[i] = (th[off : off + k], nr[off : off + k])
                     off += k
         for i in range(n):
             cr = self._rays[i]
             depth = cr.bg_depth.copy()
             color = cr.bg_color.copy()
             if hits[i] is not None:
-                p, tt, nn = hits[i]
+                tt, nn = hits[i]
+                p = cr.box_pixels(boxes[i])
                 closer = np.isfinite(tt) & (tt < depth[p])
                 q = p[closer]
                 depth[q] = tt[closer]
