@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -120,6 +120,9 @@ def _pose(r, az, h, tilt, tdir) -> Pose:
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(path=finger_paths, mass=st.floats(0.25, 0.35), seed=st.integers(0, 5))
+# found by hypothesis on a fresh machine: a finger spanning the whole lump, pushed in along the floor;
+# the squeezed clay used to be dumped into the top slice across the finger
+@example(path=[(0, 0, 0, 0, 0), (0, 0, 0.03125, 0, 0), (0.046875, 0, 0, 0, 0), (0.03125, 0, 0, 0, 0)], mass=0.25, seed=0)
 def test_volume_conserved_and_nothing_left_in_the_finger(path, mass, seed):
     m = ClayModel(ClayConfig(mass_kg=mass), 0.15, seed=seed)
     v0 = m.volume()

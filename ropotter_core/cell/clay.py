@@ -555,7 +555,9 @@ class ClayModel:
         # slices that can be carved, plus a band above the clay where deposits must avoid the finger
         k0 = max(int(np.floor(zmin / self.dz)), 0)
         k_top = min(int(np.ceil(zmax / self.dz)) + 1, self.n_slices)
-        k1 = min(k_top, n_used + 24)  # the sweep is needed up to a band above the clay only
+        # the sweep is needed wherever a deposit may go: up to the finger's top (clay squeezed against a
+        # finger that spans the lump climbs along its face; a shorter band let it be dumped into the finger)
+        k1 = k_top
         if k1 <= k0:
             return
         z = (np.arange(k0, k1) + 0.5) * self.dz
