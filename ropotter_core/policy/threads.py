@@ -12,7 +12,11 @@ def prefer_passive_openmp() -> str:
     On a shared 2-core machine a spinning OpenMP worker steals the core its partner (or the control
     loop) needs. Measured here under load: one 2-thread training step of a tiny policy took 1,983 ms
     spinning and 359 ms passive (one thread: 260-366 ms). Only effective before torch is first
-    imported; returns the policy in force ("default" when unset)."""
-    if "torch" not in sys.modules:
+    imported; returns the policy in force ("default" when unset).
+
+    Only when the machine is busy (1-minute load average above its core count): on a quiet machine
+    spinning is faster (measured here at load 0.5: 16-17 ms a chunk spinning vs 45-48 ms passive)."""
+    busy = os.getloadavg()[0] > (os.cpu_count() or 1)
+    if "torch" not in sys.modules and busy:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     return os.environ.get("OMP_WAIT_POLICY", "default")
