@@ -4,14 +4,11 @@ session.MeshTracker slices ``obs.points`` (the sparse 1,024-point merged cloud),
 slab points near the wheel for M0 ("mesh has no wheel-attached bottom row"). The observation already
 carries the section cut from the revolution's dense cloud (``cross_section`` + ``cross_section_mask``):
 this subclass feeds that to the estimator and keeps MeshTracker's way of attaching the vertices
-(boundary loop first), so the recorder and a mesh-encoder policy see the same fields as in a session.
+(boundary loop first: only ``slab`` is overridden), so the recorder and a mesh-encoder policy see the same fields as in a session.
 Drop it once MeshTracker slices the cross-section itself.
 """
 
 from __future__ import annotations
-
-import dataclasses
-from typing import Any
 
 import numpy as np
 
@@ -31,32 +28,8 @@ def section_slab(obs: Observation) -> np.ndarray:
     return slab_points(obs.points)[0]
 
 
-def attach_mesh(obs: Observation, est: Any) -> Observation:
-    """The estimate's vertices/faces on the observation, boundary loop first (as MeshTracker does)."""
-    n = len(est.vertices)
-    order = np.concatenate([est.boundary, np.setdiff1d(np.arange(n), est.boundary)])
-    inv = np.empty(n, dtype=np.int64)
-    inv[order] = np.arange(n)
-    flags = obs.flags + (() if est.ok else ("mesh_failed",))
-    return dataclasses.replace(obs, mesh_vertices=est.vertices[order], mesh_faces=inv[est.faces], flags=flags)
-
-
 class SectionMeshTracker(MeshTracker):
     """MeshTracker on the dense cross-section (see the module docstring)."""
 
-    def update(self, obs: Observation) -> tuple[Observation, Any]:
-        from ropotter_core.estimator.estimator import MeshEstimator
-
-        slab = section_slab(obs)
-        est = None
-        if self.estimator is None:
-            try:
-                self.estimator = MeshEstimator(slab, finger=self.finger, t=obs.t)
-                est = self.estimator.estimate
-            except ValueError as e:  # too few section points yet: try at the next revolution
-                self.last_error = str(e)
-        else:
-            est = self.estimator.step(slab, obs.finger_pose, obs.t)
-        if est is None:
-            return obs, None
-        return attach_mesh(obs, est), est
+    def slab(self, obs: Observation) -> np.ndarray:
+        return section_slab(obs)

@@ -111,11 +111,16 @@ class MeshTracker:
         self.estimator = None
         self.last_error = ""
 
-    def update(self, obs: Observation) -> tuple[Observation, Any]:
-        from ropotter_core.estimator.estimator import MeshEstimator
+    def slab(self, obs: Observation) -> np.ndarray:
+        """(M, 2) section points the estimator is fed: the slab of the merged cloud."""
         from ropotter_core.perception import slab_points
 
-        slab = slab_points(obs.points)[0]
+        return slab_points(obs.points)[0]
+
+    def update(self, obs: Observation) -> tuple[Observation, Any]:
+        from ropotter_core.estimator.estimator import MeshEstimator
+
+        slab = self.slab(obs)
         est = None
         if self.estimator is None:
             try:
