@@ -60,29 +60,26 @@ def _clients_main(base: str, vport: int, watchers: int, operator: bool, seconds:
         if started["n"] == need:
             ready.set()
 
+    async def count(ws, stream: str, i: int, stop: asyncio.Event) -> None:
+        """Count messages on one connection once every client is connected."""
+        connected()
+        while not stop.is_set():
+            try:
+                await asyncio.wait_for(ws.recv(), 0.5)
+            except TimeoutError:
+                continue
+            if ready.is_set():
+                counts[stream][i] += 1
+
     async def telemetry(i: int, stop: asyncio.Event) -> None:
         async with websockets.connect(ws_base + "/ws/telemetry", max_size=None) as ws:
-            connected()
-            while not stop.is_set():
-                try:
-                    await asyncio.wait_for(ws.recv(), 0.5)
-                except TimeoutError:
-                    continue
-                if ready.is_set():
-                    counts["telemetry"][i] += 1
+            await count(ws, "telemetry", i, stop)
 
     async def viewer(i: int, stop: asyncio.Event) -> None:
         async with websockets.connect(
             f"ws://127.0.0.1:{vport}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None
         ) as ws:
-            connected()
-            while not stop.is_set():
-                try:
-                    await asyncio.wait_for(ws.recv(), 0.5)
-                except TimeoutError:
-                    continue
-                if ready.is_set():
-                    counts["viser"][i] += 1
+            await count(ws, "viser", i, stop)
 
     async def teleop(stop: asyncio.Event) -> None:
         import httpx
