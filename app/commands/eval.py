@@ -53,7 +53,13 @@ def _add_policies(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tasks", default="wide,tall", help="comma-separated: wide, tall")
     p.add_argument("--masses", default="250,300,350", help="comma-separated clay masses, g")
     p.add_argument("--n", type=int, default=3, help="seeded rollouts per cell")
-    p.add_argument("--seconds", type=float, default=60.0, help="cell time per rollout, s")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="maximum cell time per rollout, s (default 1.5 x the task's longest demo); the policy's "
+                        "own finish ends a rollout earlier")
+    p.add_argument("--latency-ms", type=float, default=30.0,
+                   help="chunk delivery latency, ms (default 30: the inference budget, independent of the load)")
+    p.add_argument("--measured-latency", action="store_true",
+                   help="deliver chunks after their measured inference time instead of --latency-ms")
     p.add_argument("--seed", type=int, default=0, help="first rollout seed")
     p.add_argument("--workers", type=int, default=2, help="rollout processes")
     p.add_argument("--out", default=None, help="report folder (default reports/<date>)")
@@ -81,7 +87,10 @@ def _policies_command(args: argparse.Namespace, out) -> str:
         parts += ["--checkpoint", c]
     for d in args.demos:
         parts += ["--demos", d]
-    for flag in ("methods", "tasks", "masses", "n", "seconds", "seed", "workers", "clip_weights", "clip_model",
+    if args.measured_latency:
+        parts += ["--measured-latency"]
+    for flag in ("methods", "tasks", "masses", "n", "seconds", "latency_ms", "seed", "workers", "clip_weights",
+                 "clip_model",
                  "clip_variant", "render_size", "render_spp", "mesh_table", "mesh_duration"):
         v = getattr(args, flag)
         if v is not None:
@@ -120,6 +129,7 @@ def _run_policies(args: argparse.Namespace) -> dict:
     out = Path(args.out or f"reports/{datetime.date.today().isoformat()}")
     cfg = PolicyEvalConfig(out=out, checkpoints=ck, demos=demos, methods=methods, tasks=tasks, masses_kg=masses,
                            n=args.n, seconds=args.seconds, seed=args.seed, workers=args.workers, resume=args.resume,
+                           latency_ms=None if args.measured_latency else args.latency_ms,
                            progress=not args.no_progress)
     commands = [_policies_command(args, out)]
     return run_policies_report(cfg, commands, clip_weights=args.clip_weights, clip_model=args.clip_model,

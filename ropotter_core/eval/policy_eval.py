@@ -42,7 +42,8 @@ class PolicyEvalConfig:
     tasks: tuple[str, ...] = tuple(TASKS)
     masses_kg: tuple[float, ...] = (0.25, 0.30, 0.35)
     n: int = 3
-    seconds: float = 60.0
+    seconds: float | None = None  # maximum cell time per rollout; None: 1.5 x the task's longest demo
+    latency_ms: float | None = 30.0  # chunk delivery latency (the inference budget); None: measured
     seed: int = 0
     workers: int = 2
     resume: bool = False
@@ -60,8 +61,10 @@ class PolicyEvalConfig:
             raise ValueError(f"masses must be within 50..1000 g, got {[m * 1e3 for m in self.masses_kg]}")
         if not (isinstance(self.n, int) and self.n >= 1):
             raise ValueError(f"n (rollouts per cell) must be a positive integer, got {self.n!r}")
-        if not (np.isfinite(self.seconds) and self.seconds > 0):
+        if self.seconds is not None and not (np.isfinite(self.seconds) and self.seconds > 0):
             raise ValueError(f"seconds must be positive, got {self.seconds}")
+        if self.latency_ms is not None and not (np.isfinite(self.latency_ms) and self.latency_ms >= 0):
+            raise ValueError(f"latency_ms must be None or >= 0, got {self.latency_ms}")
         if not (isinstance(self.workers, int) and self.workers >= 1):
             raise ValueError(f"workers must be a positive integer, got {self.workers!r}")
 
@@ -168,19 +171,32 @@ def rollout_job(job: dict) -> dict:
     lump.reset(mass_kg=job["mass_kg"])
     s0 = lump.clay_state()
     policy = DiffusionPolicy.from_checkpoint(job["checkpoint"], encoder=job["method"], seed=job["seed"])
-    cfg = RolloutConfig(task=job["task"], mass_kg=job["mass_kg"], seconds=job["seconds"], seed=job["seed"])
+    cfg = RolloutConfig(task=job["task"], mass_kg=job["mass_kg"], seconds=job["seconds"], seed=job["seed"],
+                        latency_ms=job.get("latency_ms"))  # the policy's own finish ends it (StopRule)
     rep = run_rollout(policy, cfg, demos=None, needs_mesh=job["method"] == "mesh", progress=False)
     out = rep.summary()
     out["initial_od_mm"] = float(s0.outer_diameter) * 1e3
     out["initial_height_mm"] = float(s0.height) * 1e3
-    # reported where the rollout exposes them; None otherwise (the report says which were observable)
-    out["collapsed"] = getattr(rep, "collapsed", None)
-    out["estopped"] = getattr(rep, "estopped", None)
     out["final_points"] = np.zeros((0, 3), np.float32) if rep.final_points is None else np.asarray(rep.final_points, np.float32)
+    out["trace"] = np.zeros((0, 4)) if rep.trace is None else np.asarray(rep.trace, np.float32)
+    out["perceived"] = np.zeros((0, 3)) if rep.perceived is None else np.asarray(rep.perceived, np.float32)
     return out
 
 
-def plan_jobs(cfg: PolicyEvalConfig, usable: dict[tuple[str, str], dict]) -> list[dict]:
+def task_seconds(cfg: PolicyEvalConfig, demos: dict[str, DemoSet]) -> dict[str, float]:
+    """Maximum cell time per task: ``cfg.seconds``, else 1.5 x the longest demonstration trained on."""
+    from ropotter_core.policy.rollout import MAX_DEMO_FACTOR, demo_duration_s
+
+    out = {}
+    for t in cfg.tasks:
+        longest = demo_duration_s(demos[t].path, t) if (cfg.seconds is None and t in demos) else None
+        out[t] = float(cfg.seconds if cfg.seconds is not None else (MAX_DEMO_FACTOR * longest if longest else 60.0))
+    return out
+
+
+def plan_jobs(cfg: PolicyEvalConfig, usable: dict[tuple[str, str], dict],
+              seconds: dict[str, float] | None = None) -> list[dict]:
+    seconds = seconds or {}
     jobs = []
     for (method, task), ck in sorted(usable.items()):
         for m in cfg.masses_kg:
@@ -189,7 +205,8 @@ def plan_jobs(cfg: PolicyEvalConfig, usable: dict[tuple[str, str], dict]) -> lis
                 jobs.append({
                     "key": job_key(method, task, f"{round(m * 1e3)}g", f"s{seed}"),
                     "method": method, "task": task, "mass_kg": float(m), "seed": seed,
-                    "seconds": float(cfg.seconds), "checkpoint": ck["path"], "checkpoint_mtime": ck["mtime"],
+                    "seconds": float(seconds.get(task, cfg.seconds or 60.0)), "latency_ms": cfg.latency_ms,
+                    "checkpoint": ck["path"], "checkpoint_mtime": ck["mtime"],
                 })
     return jobs
 
@@ -230,6 +247,7 @@ def cell_metrics(results: list[dict], demos: DemoSet | None, task: str, tol_mm: 
             "od_err_mm": r["outer_diameter_mm"] - od_goal, "height_err_mm": r["height_mm"] - h_goal,
             "within_tol": bool(ok), "bcd_median_mm": float(np.median(b)) if b else None,
             "failures": kinds, "chunks": r.get("chunks"), "observations": r.get("observations"),
+            "ended_by": r.get("ended_by"), "seconds": r.get("seconds"),
             "over_budget": r.get("over_budget"), "inference_ms_median": r.get("inference_ms_median"),
             "clip": r.get("clip"),
         })
@@ -244,6 +262,7 @@ def cell_metrics(results: list[dict], demos: DemoSet | None, task: str, tol_mm: 
         "height_err_mm_median": float(np.median([p["height_err_mm"] for p in per])) if per else None,
         "within_tol": within, "within_tol_fraction": within / n if n else None,
         "failures": fails, "clip": _stats(clips), "rollouts": per,
+        "ended_by": {k: sum(p["ended_by"] == k for p in per) for k in sorted({str(p["ended_by"]) for p in per})},
     }
 
 
@@ -276,7 +295,8 @@ def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
                 demo_err[t] = str(e)
         if t in demo_err:
             problems.append(f"{t}: {demo_err[t]} -- BCD and CLIP cannot be computed for {t}")
-    jobs = plan_jobs(cfg, usable)
+    seconds = task_seconds(cfg, demos)
+    jobs = plan_jobs(cfg, usable, seconds)
     sweep = run_sweep(jobs, cfg.out / "rollouts", "ropotter_core.eval.policy_eval:rollout_job", workers=cfg.workers,
                       resume=cfg.resume, progress=cfg.progress, desc="eval policies")
     for k, msg in sweep.failed.items():
@@ -309,9 +329,18 @@ def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
         "cells": cells, "reference": reference, "clip": {k: v for k, v in clip_info.items() if k != "reference"},
         "targets": targets(cells, cfg), "problems": problems,
         "sweep": {"jobs": len(jobs), "ran": len(sweep.ran), "reused": len(sweep.reused), "failed": sweep.failed},
+        "max_seconds": seconds,
         "observability": {
-            "collapse": "observed" if any(r.get("collapsed") is not None for rs in by_cell.values() for r in rs)
-            else "not exposed by run_rollout (RolloutReport has no collapsed flag): shown as n/a",
+            "collapse": "the cell's collapse flag at the end of the rollout (the truth the demos' gt_collapsed "
+            "label uses; read for the report only, never to stop)"
+            if any(r.get("collapsed") is not None for rs in by_cell.values() for r in rs)
+            else "not exposed by these results (older RolloutReport without a collapsed flag): shown as n/a",
+            "ended_by": "policy_finished: the commanded finger worked the clay, then stayed >= 120 mm for 0.5 s "
+            "(the demos' finish); max_seconds: the fallback maximum (1.5 x the longest demo unless --seconds); "
+            "estop: the safety layer's e-stop latched. No goal or truth-based stop in evaluation.",
+            "latency": f"chunks delivered {cfg.latency_ms} ms after planning (the inference budget), so the "
+            "machine's load does not score the policy; measured inference times are reported beside"
+            if cfg.latency_ms is not None else "chunks delivered after their measured inference time",
             "safety_stop": "from the safety layer's notes (e-stop latched / refused)",
             "stuck": f"no chunk planned, or final OD and height within {STUCK_MM} mm of the initial lump",
         },

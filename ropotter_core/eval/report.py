@@ -131,28 +131,36 @@ def feature_picture(res: dict, path: Path) -> Path | None:
 
 def policy_table_md(res: dict) -> str:
     rows = ["| Method | Task | Clay [g] | n | CLIP sim. ↑ | BCD median [mm] ↓ (IQR) | OD [mm] (goal) | Height [mm] (goal) "
-            "| within 5 mm | collapse / stuck / safety stop |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+            "| within 5 mm | collapse / stuck / safety stop | ended: finished / max time / e-stop |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for t, ref in res["reference"].items():
         b = ref["bcd_mm"]
         ms = [1e3 * m for m in (res["demos"].get(t) or {}).get("masses_kg", []) if np.isfinite(m)]
         mass = f"{min(ms):.0f}–{max(ms):.0f}" if ms else "?"
         rows.append(f"| Demonstrations | {t} | {mass} | {ref['n_demos']} | {_fmt((ref.get('clip') or {}).get('median'), 3)} "
-                    f"| {_fmt(b['median'])} ({_fmt(b['q1'])}–{_fmt(b['q3'])}) | | | | |")
+                    f"| {_fmt(b['median'])} ({_fmt(b['q1'])}–{_fmt(b['q3'])}) | | | | | |")
     for c in res["cells"]:
         od, h = (1e3 * x for x in TASKS[c["task"]])
         if c["n"] == 0:
             why = c.get("skipped") or "no finished rollouts"
-            rows.append(f"| {c['label']} | {c['task']} | {c['mass_g']} | 0 | – | – | – | – | – | {why} |")
+            rows.append(f"| {c['label']} | {c['task']} | {c['mass_g']} | 0 | – | – | – | – | – | {why} | |")
             continue
         b, f = c["bcd_mm"], c["failures"]
         rows.append(
             f"| {c['label']} | {c['task']} | {c['mass_g']} | {c['n']} | {_fmt(c['clip']['median'], 3)} "
             f"| {_fmt(b['median'])} ({_fmt(b['q1'])}–{_fmt(b['q3'])}) | {_fmt(c['od_mm']['median'], 1)} ({od:.0f}) "
             f"| {_fmt(c['height_mm']['median'], 1)} ({h:.0f}) | {c['within_tol']}/{c['n']} "
-            f"| {'n/a' if f['collapse'] is None else f['collapse']} / {f['stuck']} / {f['safety_stop']} |"
+            f"| {'n/a' if f['collapse'] is None else f['collapse']} / {f['stuck']} / {f['safety_stop']} "
+            f"| {_ended(c)} |"
         )
     return "\n".join(rows)
+
+
+def _ended(c: dict) -> str:
+    e = c.get("ended_by") or {}
+    if not e or set(e) <= {"None"}:
+        return "n/a"
+    return f"{e.get('policy_finished', 0)} / {e.get('max_seconds', 0)} / {e.get('estop', 0)}"
 
 
 def mesh_table_md(mesh: dict | None) -> str:

@@ -7,6 +7,13 @@ planning time + the measured inference time, as the console's worker thread woul
 late inference shows up as dropped stale actions and is counted as over budget, not hidden by the
 virtual clock. The result scores the final bowl: outer diameter and height of the simulated clay,
 and the BCD of the last perceived cloud to the demonstrated bowls' last perceived clouds.
+
+When to stop is the policy's own decision, read off what it commands (``StopRule``): every demonstration
+ends with the expert's "finish" (lift the finger out to 0.13 m and hold), so a rollout ends once the
+commanded finger has worked the clay and then stayed up at the finish height for ``hold_s``. The
+simulator's truth and the goal are never consulted for that (stopping on the measured bowl would be
+the expert's skill, not the policy's); ``seconds`` is only the fallback maximum. ``ended_by`` says which
+ended the rollout. The clay's collapse flag and e-stops are read for the report only.
 """
 
 from __future__ import annotations
@@ -24,12 +31,64 @@ from ropotter_core.types import ActionChunk, Observation, Policy
 
 
 @dataclass(frozen=True)
+class StopRule:
+    """The policy has finished the way the demonstrations do (SI units).
+
+    Worked: the commanded finger tip has spent ``work_s`` in all below ``work_z`` (the demos press to the
+    floor, 10-25 mm, within seconds; the start pose and the approach are far above). Finished: after
+    that, the commanded tip has stayed at or above ``finish_z`` for ``hold_s`` without a break (the demos
+    lift to 130 mm and hold 0.6-1.0 s above 120 mm at their end; no pass in between goes above ~90 mm).
+    """
+
+    finish_z: float = 0.12
+    hold_s: float = 0.5
+    work_z: float = 0.05
+    work_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("finish_z", "hold_s", "work_z", "work_s"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"stop rule {name} must be positive and finite, got {v}")
+        if self.work_z >= self.finish_z:
+            raise ValueError(f"stop rule work_z ({self.work_z}) must be below finish_z ({self.finish_z})")
+
+
+class FinishDetector:
+    """Feeds on the commanded finger height tick by tick; ``finished`` once ``StopRule`` holds."""
+
+    def __init__(self, rule: StopRule, dt: float) -> None:
+        self.rule, self.dt = rule, float(dt)
+        self.worked_s = 0.0
+        self.up_s = 0.0
+        self.finished = False
+
+    def update(self, z: float | None) -> bool:
+        if z is None or not np.isfinite(z):
+            return self.finished
+        if z < self.rule.work_z:
+            self.worked_s += self.dt
+        worked = self.worked_s >= self.rule.work_s - 1e-9
+        self.up_s = self.up_s + self.dt if (worked and z >= self.rule.finish_z) else 0.0
+        if self.up_s >= self.rule.hold_s - 1e-9:
+            self.finished = True
+        return self.finished
+
+
+@dataclass(frozen=True)
 class RolloutConfig:
+    """``seconds`` is the maximum cell time (the fallback when the policy never finishes); ``stop`` None
+    runs the full ``seconds``."""
+
     task: str = "wide"
     mass_kg: float = 0.25
     seconds: float = 60.0
     budget_ms: float = 1000.0 / schema.CONTROL_HZ  # one control tick
     seed: int = 0
+    stop: StopRule | None = field(default_factory=StopRule)
+    # None: a chunk reaches the loop after its measured (wall-clock) inference time, as in the console;
+    # a number: after this fixed latency, so a sweep on a loaded machine scores the policy, not the load
+    latency_ms: float | None = None
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -40,6 +99,8 @@ class RolloutConfig:
             raise ValueError(f"seconds must be positive, got {self.seconds}")
         if not (np.isfinite(self.budget_ms) and self.budget_ms > 0):
             raise ValueError(f"budget_ms must be positive, got {self.budget_ms}")
+        if self.latency_ms is not None and not (np.isfinite(self.latency_ms) and self.latency_ms >= 0):
+            raise ValueError(f"latency_ms must be None or >= 0, got {self.latency_ms}")
 
 
 @dataclass(frozen=True)
@@ -48,7 +109,14 @@ class RolloutReport:
 
     task: str
     mass_kg: float
-    seconds: float
+    seconds: float  # cell time the rollout ran
+    max_seconds: float
+    latency_ms: float | None  # the fixed delivery latency, None: measured inference time
+    ended_by: str  # "policy_finished" | "max_seconds" | "estop"
+    collapsed: bool  # the clay's wall slumped (the cell's truth, as the demos' gt_collapsed label)
+    estopped: bool  # the safety layer's e-stop latched at some tick
+    estop_ticks: int
+    refused_ticks: int  # ticks whose command the safety layer refused outright
     outer_diameter_mm: float
     height_mm: float
     wall_thickness_mm: float
@@ -66,19 +134,37 @@ class RolloutReport:
     overruns: int
     safety_notes: dict[str, int] = field(default_factory=dict)
     final_points: np.ndarray | None = None
+    trace: np.ndarray | None = None  # (T, 4): t, commanded x, y, z (m) every ``TRACE_EVERY`` ticks
+    perceived: np.ndarray | None = None  # (K, 3): t, perceived OD, height (m) of each observation
 
     def summary(self) -> dict:
         d = dataclasses.asdict(self)
-        d.pop("final_points")
+        for k in ("final_points", "trace", "perceived"):
+            d.pop(k)
         return d
 
 
-def demo_duration_s(path: str | Path) -> float | None:
-    """The longest demonstrated episode (s), from the store's episode metadata; None when unknown."""
+TRACE_EVERY = 5  # ticks: 5 Hz, enough to read the passes off a failed rollout
+
+
+MAX_DEMO_FACTOR = 1.5  # a rollout's default maximum: this many times the longest demonstration
+
+
+def demo_duration_s(path: str | Path, task: str | None = None) -> float | None:
+    """The longest demonstrated episode (s) of ``task`` (any when None) that is not labelled a failure
+    (what the policies are trained on), from the store's episode metadata; None when unknown."""
     import zarr
 
-    eps = zarr.open_group(str(path), mode="r").attrs.get("episodes", [])
-    d = [float(e["duration_s"]) for e in eps if isinstance(e, dict) and e.get("duration_s")]
+    root = zarr.open_group(str(path), mode="r")
+    eps = list(root.attrs.get("episodes", []))
+    labels = list(root.attrs.get("labels", []))
+    d = []
+    for i, e in enumerate(eps):
+        if not (isinstance(e, dict) and e.get("duration_s")):
+            continue
+        label = labels[i] if i < len(labels) else e.get("label")
+        if label != "failure" and (task is None or e.get("task", task) == task):
+            d.append(float(e["duration_s"]))
     return max(d) if d else None
 
 
@@ -110,12 +196,13 @@ def run_rollout(
     needs_mesh: bool = False,
     progress: bool = True,
 ) -> RolloutReport:
-    """Roll ``policy`` out for ``cfg.seconds`` of cell time in the headless ``Session`` the demonstrations
-    were recorded with (same start pose, arm limits, cameras, perception and mesh record order)."""
+    """Roll ``policy`` out in the headless ``Session`` the demonstrations were recorded with (same start
+    pose, arm limits, cameras, perception and mesh record order) until it finishes (``cfg.stop``), the
+    e-stop latches, or ``cfg.seconds`` of cell time have passed."""
     from tqdm import tqdm
 
     from ropotter_core.eval.chamfer import bcd_mm
-    from ropotter_core.session import Session, SessionConfig
+    from ropotter_core.session import Session, SessionConfig, measure_observation
 
     session = Session(SessionConfig(task=cfg.task, mass_kg=cfg.mass_kg, seed=cfg.seed, estimator=needs_mesh))
     if hasattr(policy, "reset"):
@@ -124,8 +211,14 @@ def run_rollout(
     inf_ms: list[float] = []
     over = [0]
     last_obs: list[Observation] = []
+    perceived: list[tuple[float, float, float]] = []
 
     def plan(obs: Observation) -> None:  # re-plan on every new observation
+        try:
+            m = measure_observation(obs)
+            perceived.append((float(obs.t), m.outer_diameter, m.height))
+        except ValueError:
+            pass
         if needs_mesh and obs.mesh_vertices is None:
             return  # RoPotter-Mesh not initialised yet (first turn): hold, as the console does
         rec = session.loop.last_record
@@ -133,22 +226,48 @@ def run_rollout(
         inf_ms.append(chunk.inference_ms)
         if chunk.inference_ms > cfg.budget_ms:
             over[0] += 1
-        pending[:] = [(rec.t_actual + chunk.inference_ms / 1e3, chunk)]
+        lat = chunk.inference_ms if cfg.latency_ms is None else cfg.latency_ms
+        pending[:] = [(rec.t_actual + lat / 1e3, chunk)]
         last_obs[:] = [obs]
 
     session.on_observation.append(plan)
     notes: dict[str, int] = {}
+    dt = 1.0 / schema.CONTROL_HZ
     n_ticks = max(1, round(cfg.seconds * schema.CONTROL_HZ))
+    finish = FinishDetector(cfg.stop, dt) if cfg.stop is not None else None
+    commanded: np.ndarray | None = None
+    trace: list[tuple[float, float, float, float]] = []
+    ended_by, ticks, estop_ticks, refused_ticks = "max_seconds", 0, 0, 0
     desc = f"rollout {cfg.task} {cfg.mass_kg * 1e3:.0f} g"
-    for _ in tqdm(range(n_ticks), desc=desc, unit="tick", disable=not progress):
+    bar = tqdm(total=n_ticks, desc=desc, unit="tick", disable=not progress)
+    for i in range(n_ticks):
         session.loop.clock.sleep_until(session.loop.next_due())
         if pending and session.loop.now >= pending[0][0]:
             session.loop.submit_chunk(pending.pop()[1])  # delivered when inference would have finished
         st = session.tick()
-        for r in st.record.reasons:  # counted by kind: "step limited # -> # mm"
+        ticks += 1
+        bar.update(1)
+        rec = st.record
+        refused = False
+        for r in rec.reasons:  # counted by kind: "step limited # -> # mm"
             key = re.sub(r"\d+(\.\d+)?", "#", r)
             notes[key] = notes.get(key, 0) + 1
+            refused |= r.startswith("refused")
+        refused_ticks += refused
+        if rec.command is not None:
+            commanded = np.asarray(rec.command.pose.position, float)
+        if commanded is not None and i % TRACE_EVERY == 0:
+            trace.append((float(rec.t_actual), *map(float, commanded)))
+        if rec.estopped:
+            estop_ticks += 1
+            ended_by = "estop"  # nothing moves until an operator resets it: the rollout is over
+            break
+        if finish is not None and finish.update(None if commanded is None else float(commanded[2])):
+            ended_by = "policy_finished"
+            break
+    bar.close()
     od_gt, h_gt = session.ground_truth()
+    clay = session.cell.clay_state()
     final = last_obs[0] if last_obs else session.last_observation
     bcds = [bcd_mm(final.points, d) for d in demos] if (demos and final is not None) else []
     stats = session.loop.stats()
@@ -156,10 +275,17 @@ def run_rollout(
     return RolloutReport(
         task=cfg.task,
         mass_kg=cfg.mass_kg,
-        seconds=cfg.seconds,
+        seconds=ticks * dt,
+        max_seconds=cfg.seconds,
+        latency_ms=cfg.latency_ms,
+        ended_by=ended_by,
+        collapsed=bool(clay.collapsed),
+        estopped=estop_ticks > 0,
+        estop_ticks=estop_ticks,
+        refused_ticks=refused_ticks,
         outer_diameter_mm=od_gt * 1e3,
         height_mm=h_gt * 1e3,
-        wall_thickness_mm=float(session.cell.clay_state().wall_thickness) * 1e3,
+        wall_thickness_mm=float(clay.wall_thickness) * 1e3,
         goal_diameter_mm=od * 1e3,
         goal_height_mm=h * 1e3,
         bcd_mm_mean=float(np.mean(bcds)) if bcds else None,
@@ -174,4 +300,6 @@ def run_rollout(
         overruns=int(stats.overruns),
         safety_notes=notes,
         final_points=None if final is None else final.points,
+        trace=np.asarray(trace, float).reshape(-1, 4),
+        perceived=np.asarray(perceived, float).reshape(-1, 3),
     )
