@@ -556,14 +556,16 @@ class CellService:
         return obs
 
     def _update_mesh(self, obs: Any) -> Any:
-        """RoPotter-Mesh on the observation's dense cross-section (app.mesh_tracking): M0 from the first
-        usable section, then one step per observation; returns the observation with the mesh attached."""
+        """RoPotter-Mesh (session.MeshTracker, the one every path uses: the observation's dense
+        cross-section): M0 from the first usable section, then one step per observation; returns the
+        observation with the mesh attached. Frames here carry the tick's measured finger pose, the
+        forward kinematics of its joint angles, so the observation's pose is the finger of Algorithm 1."""
         if not self.available("estimator") or obs.cross_section is None:
             return obs
         if self._estimator is None:
-            from app.mesh_tracking import SectionMeshTracker
+            from ropotter_core.session import MeshTracker
 
-            self._estimator = SectionMeshTracker(self._finger)
+            self._estimator = MeshTracker(self._finger)
         tracker = self._estimator
         first = tracker.estimator is None
         out, est = tracker.update(obs)

@@ -70,66 +70,128 @@ class SessionTick:
 
 
 class StateHistory:
-    """Recent robot states, to give each camera frame the finger pose at the frame's own time."""
+    """Recent robot states, to give each camera frame the finger pose (and joint angles) at its own time.
 
-    def __init__(self, maxlen: int = 64) -> None:
+    With joint angles and a forward-kinematics function (``fk``, q -> finger Pose) the pose between two
+    states is the forward kinematics of the linearly interpolated joint angles (the arm moves in joint
+    space), so the pose perception is given for a frame and the joint angles RoPotter-Mesh is given for
+    the observation that frame closes (``q_at``, Algorithm 1 line 7) are the same finger, bit for bit.
+    Without them the pose is interpolated directly (position linearly, rotation by slerp).
+    """
+
+    def __init__(self, maxlen: int = 64, fk: Callable[[np.ndarray], Pose] | None = None) -> None:
         self._t: deque[float] = deque(maxlen=maxlen)
         self._p: deque[Pose] = deque(maxlen=maxlen)
+        self._q: deque[np.ndarray | None] = deque(maxlen=maxlen)
+        self.fk = fk
 
     def clear(self) -> None:
         self._t.clear()
         self._p.clear()
+        self._q.clear()
 
-    def add(self, t: float, pose: Pose) -> None:
+    def add(self, t: float, pose: Pose, q: np.ndarray | None = None) -> None:
         if self._t and t < self._t[-1]:
             raise ValueError(f"robot state at t={t} is older than the last one ({self._t[-1]})")
+        if q is not None:
+            q = np.array(q, dtype=float).reshape(-1)
+            if not (q.size and np.all(np.isfinite(q))):
+                q = None  # a backend without joint angles (or a bad reading): poses only
         self._t.append(float(t))
         self._p.append(pose)
+        self._q.append(q)
 
-    def pose_at(self, t: float) -> Pose | None:
-        """Interpolated finger pose at t (the nearest end outside the history; None when empty)."""
-        if not self._t:
-            return None
+    def _bracket(self, t: float) -> tuple[int, int, float]:
+        """Indices (a, b) of the states around t and the fraction from a to b (a == b at the ends)."""
         ts = np.fromiter(self._t, float)
         i = int(np.searchsorted(ts, t, side="right"))
         if i == 0:
-            return self._p[0]
+            return 0, 0, 0.0
         if i >= len(ts) or abs(ts[i - 1] - t) < 1e-9:
-            return self._p[i - 1]
-        a, b = self._p[i - 1], self._p[i]
-        f = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
-        rot = Slerp([0.0, 1.0], Rotation.concatenate([a.rotation, b.rotation]))([f])[0]
-        return Pose.from_rotation(a.position + f * (b.position - a.position), rot)
+            return i - 1, i - 1, 0.0
+        return i - 1, i, (t - ts[i - 1]) / (ts[i] - ts[i - 1])
+
+    def q_at(self, t: float) -> np.ndarray | None:
+        """Joint angles at t, linearly interpolated (the nearest end outside the history); None when
+        the history is empty or a bracketing state has none."""
+        if not self._t:
+            return None
+        a, b, f = self._bracket(t)
+        qa, qb = self._q[a], self._q[b]
+        if qa is None or qb is None or qa.shape != qb.shape:
+            return None
+        return qa.copy() if a == b else qa + f * (qb - qa)
+
+    def pose_at(self, t: float) -> Pose | None:
+        """The finger pose at t (the nearest end outside the history; None when empty)."""
+        if not self._t:
+            return None
+        if self.fk is not None:
+            q = self.q_at(t)
+            if q is not None:
+                return self.fk(q)
+        a, b, f = self._bracket(t)
+        if a == b:
+            return self._p[a]
+        pa, pb = self._p[a], self._p[b]
+        rot = Slerp([0.0, 1.0], Rotation.concatenate([pa.rotation, pb.rotation]))([f])[0]
+        return Pose.from_rotation(pa.position + f * (pb.position - pa.position), rot)
+
+
+def section_points(obs: Observation) -> np.ndarray:
+    """(M, 2) (x, z) section points of an observation, what RoPotter-Mesh is fed (Algorithm 1 lines 1, 9).
+
+    The masked dense cross-section (cut from the revolution's full merged cloud before downsampling)
+    when the observation carries one; else the slab of the 1,024-point merged cloud, which near the
+    wheel often holds too few points for M0's wheel-attached bottom row.
+    """
+    if obs.cross_section is not None and obs.cross_section_mask is not None:
+        cs = np.asarray(obs.cross_section, dtype=float).reshape(-1, 2)
+        mask = np.asarray(obs.cross_section_mask, dtype=bool).reshape(-1)
+        if len(mask) != len(cs):
+            raise ValueError(f"cross_section_mask has {len(mask)} entries for {len(cs)} section points")
+        if mask.any():
+            return cs[mask]
+    from ropotter_core.perception import slab_points
+
+    return slab_points(obs.points)[0]
 
 
 class MeshTracker:
     """RoPotter-Mesh over a stream of merged observations: M0 from the first usable section, then one
-    step per observation; the vertices travel with the observation (``mesh_vertices``/``mesh_faces``)."""
+    step per observation; the vertices travel with the observation (``mesh_vertices``/``mesh_faces``).
 
-    def __init__(self, finger: Any) -> None:
+    The one tracker of every path (demonstrations, replay, rollouts, the console): it feeds the
+    estimator ``section_points(obs)`` and, when the caller has them, the robot's joint angles at the
+    observation's time (the finger by forward kinematics, Algorithm 1 line 7); else the observation's
+    finger pose.
+    """
+
+    def __init__(self, finger: Any, config: Any = None, kinematics: Any = None) -> None:
         self.finger = finger
+        self.config = config
+        self.kinematics = kinematics
         self.estimator = None
         self.last_error = ""
 
-    def slab(self, obs: Observation) -> np.ndarray:
-        """(M, 2) section points the estimator is fed: the slab of the merged cloud."""
-        from ropotter_core.perception import slab_points
-
-        return slab_points(obs.points)[0]
-
-    def update(self, obs: Observation) -> tuple[Observation, Any]:
+    def update(self, obs: Observation, q: np.ndarray | None = None) -> tuple[Observation, Any]:
         from ropotter_core.estimator.estimator import MeshEstimator
 
-        slab = self.slab(obs)
+        try:
+            slab = section_points(obs)
+        except ValueError as e:  # a malformed observation: no step, the last good mesh stays
+            self.last_error = str(e)
+            return dataclasses.replace(obs, flags=obs.flags + ("mesh_failed",)), None
         est = None
         if self.estimator is None:
             try:
-                self.estimator = MeshEstimator(slab, finger=self.finger, t=obs.t)
+                self.estimator = MeshEstimator(slab, finger=self.finger, config=self.config, t=obs.t,
+                                               kinematics=self.kinematics)
                 est = self.estimator.estimate
             except ValueError as e:  # too few section points yet: try at the next revolution
                 self.last_error = str(e)
         else:
-            est = self.estimator.step(slab, obs.finger_pose, obs.t)
+            est = self.estimator.step(slab, obs.finger_pose, obs.t, q=q)
         if est is None:
             return obs, None
         flags = obs.flags + (() if est.ok else ("mesh_failed",))
@@ -174,7 +236,12 @@ class Session:
         self.input = input_source
         self.policy = policy
         self.recorder = recorder
-        self.history = StateHistory()
+        # the kinematics the arm's reported finger pose comes from: frames and the estimator get the
+        # finger by its forward kinematics of the joint angles (none: poses only)
+        self.state_kin = getattr(self.backend, "kin", None)
+        if not callable(getattr(self.state_kin, "finger_pose", None)):
+            self.state_kin = None
+        self.history = StateHistory(fk=self.state_kin.finger_pose if self.state_kin is not None else None)
         self.mesh: MeshTracker | None = None
         self.last_observation: Observation | None = None
         self.observations = 0
@@ -202,7 +269,7 @@ class Session:
             self.backend.reset(q)
         self.perception.reset()
         self.history.clear()
-        self.mesh = MeshTracker(self.finger) if c.estimator else None
+        self.mesh = MeshTracker(self.finger, kinematics=self.state_kin) if c.estimator else None
         self.last_observation = None
         self.observations = 0
         self.loop = ControlLoop(self.backend, cell=self.cell, input_source=self.input,
@@ -220,7 +287,7 @@ class Session:
     def tick(self) -> SessionTick:
         rec = self.loop.tick()
         st = rec.state
-        self.history.add(rec.t_actual, st.finger_pose)
+        self.history.add(rec.t_actual, st.finger_pose, st.q if self.state_kin is not None else None)
         ct = rec.cell
         frames: list[tuple[CameraFrame, Pose | None]] = []
         results = []
@@ -254,7 +321,7 @@ class Session:
         self.observations += 1
         if self.mesh is None:
             return obs, None
-        return self.mesh.update(obs)
+        return self.mesh.update(obs, q=self.history.q_at(obs.t))
 
     def _deliver(self, obs: Observation, pose: Pose, t: float) -> None:
         self.last_observation = obs

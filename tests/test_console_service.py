@@ -202,12 +202,12 @@ def test_observations_carry_the_mesh_from_the_dense_cross_section(svc):
     RoPotter-Mesh attached, estimated from the dense section (far more points than the sparse cloud's slab)."""
     if not svc.available("estimator") or not svc.available("perception"):
         pytest.skip("perception or estimator not in this build")
-    from app.mesh_tracking import section_slab
     from ropotter_core.perception import slab_points
+    from ropotter_core.session import section_points
 
     wait_until(lambda: svc.scene().mesh_vertices is not None and svc._last_obs is not None
                and svc._last_obs.mesh_vertices is not None, 120, what="an observation with the mesh attached")
     obs = svc._last_obs
     assert obs.mesh_faces is not None and obs.mesh_faces.max() < len(obs.mesh_vertices)
-    assert len(section_slab(obs)) > len(slab_points(obs.points)[0])
+    assert len(section_points(obs)) > len(slab_points(obs.points)[0])
     assert not [e for e in svc.state_dict()["errors"] if "no wheel-attached bottom row" in e]
