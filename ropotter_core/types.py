@@ -157,6 +157,21 @@ class CameraIntrinsics:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
 
+def check_T_W_C(T_W_C: np.ndarray, camera: str) -> np.ndarray:
+    """A camera extrinsic as a float (4, 4) array, or a ValueError naming the camera.
+
+    It must be finite and its rotation proper (orthonormal, det +1): a mirrored or sheared one would
+    put every back-projected point in the wrong place without any other symptom.
+    """
+    T = np.asarray(T_W_C, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"camera {camera}: T_W_C must be a finite 4x4 matrix")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError(f"camera {camera}: T_W_C rotation is not a proper rotation")
+    return T
+
+
 @dataclass(frozen=True)
 class CameraFrame:
     """One RGB-D frame: depth uint16 (H,W) x ``depth_scale`` metres, colour uint8 (H,W,3).

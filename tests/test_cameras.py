@@ -84,6 +84,8 @@ def test_bad_camera_config():
         CameraConfig("x", T_W_C=np.eye(3))
     with pytest.raises(ValueError, match="rotation"):
         CameraConfig("x", T_W_C=np.diag([1.0, 1.0, 2.0, 1.0]))
+    with pytest.raises(ValueError, match="'x': T_W_C rotation is not a proper rotation"):  # a mirror
+        CameraConfig("x", T_W_C=np.diag([1.0, 1.0, -1.0, 1.0]))
     with pytest.raises(ValueError, match="eye and target"):
         CameraConfig.look_at("x", (0, 0, 1), (0, 0, 1))
     with pytest.raises(ValueError, match="unique"):

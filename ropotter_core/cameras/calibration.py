@@ -31,6 +31,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from ropotter_core.types import check_T_W_C
+
 CALIBRATION_VERSION = 1
 MARKERS = ("green", "blue")
 
@@ -86,13 +88,7 @@ class CameraCalibration:
     omega: float = 0.0
 
     def __post_init__(self) -> None:
-        T = np.asarray(self.T_W_C, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise ValueError(f"camera {self.serial}: T_W_C must be a finite 4x4 matrix")
-        R = T[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-            raise ValueError(f"camera {self.serial}: T_W_C rotation is not a proper rotation")
-        object.__setattr__(self, "T_W_C", T)
+        object.__setattr__(self, "T_W_C", check_T_W_C(self.T_W_C, self.serial))
 
 
 @dataclass(frozen=True)

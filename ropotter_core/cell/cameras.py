@@ -23,7 +23,9 @@ seed (a random window per frame) because drawing 150k normals per tick costs mor
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -40,7 +42,7 @@ from ropotter_core.cell.wheel import (
     Wheel,
     WheelConfig,
 )
-from ropotter_core.types import CameraFrame, CameraIntrinsics, FingerGeometry, Pose
+from ropotter_core.types import CameraFrame, CameraIntrinsics, FingerGeometry, Pose, check_T_W_C
 
 LIGHT_DIR = np.array([0.35, 0.45, 0.82]) / np.linalg.norm([0.35, 0.45, 0.82])
 
@@ -78,13 +80,7 @@ class CameraConfig:
     min_range: float = 0.16  # D415 minimum depth
 
     def __post_init__(self) -> None:
-        T = np.asarray(self.T_W_C, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise ValueError(f"camera {self.camera_id!r} T_W_C must be a finite 4x4 matrix")
-        R = T[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-            raise ValueError(f"camera {self.camera_id!r} T_W_C rotation is not a rotation matrix")
-        object.__setattr__(self, "T_W_C", T)
+        object.__setattr__(self, "T_W_C", check_T_W_C(self.T_W_C, repr(self.camera_id)))
         if self.width < 8 or self.height < 8:
             raise ValueError(f"camera {self.camera_id!r} resolution {self.width}x{self.height} is too small")
         if not 10.0 <= self.hfov_deg <= 150.0:
@@ -135,6 +131,17 @@ def default_cameras(
     return [top, side]
 
 
+class _Layer(NamedTuple):
+    """One camera's background + clay, cast once per clay scene: what every frame starts from."""
+
+    depth: np.ndarray  # (HW,) float32, m along z_C; inf: no surface
+    color: np.ndarray  # (HW, 3) uint8
+    valid: np.ndarray  # (HW,) bool: within the sensor's range
+    sigma: np.ndarray  # (HW,) float32 depth noise sigma, m
+    dropp: np.ndarray  # (HW,) float32 chance of no return (depth edges, random)
+    marker_ok: np.ndarray  # per marker_px: the wheel's paint is not hidden by clay
+
+
 class _CameraRays:
     """Per-camera precomputation: pixel rays in W (z_C = 1, so a ray parameter is a depth) and the
     static background (wheel head, rim band, splash pan) already cast."""
@@ -153,6 +160,11 @@ class _CameraRays:
         self.rays32 = np.concatenate(
             [np.broadcast_to(self.origin, self.dirs.shape), self.dirs], axis=1
         ).astype(np.float32)
+        # pixel indices and coordinates, so per-frame code slices views instead of building grids
+        self.pix = np.arange(H * W).reshape(H, W)
+        self.u_f = np.arange(W, dtype=np.float64)
+        self.v_f = np.arange(H, dtype=np.float64)
+        self._t, self._R = cam.T_W_C[:3, 3].copy(), R.copy()
         self._cast_background(wheel)
 
     def _cast_background(self, wheel: WheelConfig) -> None:
@@ -197,6 +209,7 @@ class _CameraRays:
         zv = np.where(self.bg_valid, depth, 0.0)
         self.bg_sigma = cam.noise.sigma(zv).astype(np.float32)
         self.bg_edge = _edges(zv.reshape(cam.height, cam.width), cam.noise.edge_jump_m).ravel()
+        self.bg_dropp = _dropout_odds(self.bg_edge, cam.noise)
         self.bg_shade = _shade(normal, d)
         self.bg_color = np.clip(color * self.bg_shade[:, None], 0, 255).astype(np.uint8)
         # wheel-top pixels that can show a marker: near the marker circle
@@ -209,31 +222,37 @@ class _CameraRays:
         self.marker_xy = p[near, :2][order]
         self.marker_theta = theta[order]
         self.marker_shade = self.bg_shade[near][order]
+        self.marker_level = (self.marker_shade * 255.0).astype(np.uint8)  # index into a colour LUT
         self.marker_halfangle = np.arctan2(wheel.marker_size * 0.75, wheel.marker_radius - wheel.marker_size)
 
-    def marker_candidates(self, centre_angle: float) -> np.ndarray:
-        """Indices into marker_px within the marker's angular window around ``centre_angle``."""
+    def marker_candidates(self, centre_angles) -> np.ndarray:
+        """Indices into marker_px within the markers' angular windows around ``centre_angles``."""
         th, h = self.marker_theta, self.marker_halfangle
-        c = (centre_angle + np.pi) % (2 * np.pi) - np.pi
-        out = []
-        for shift in (-2 * np.pi, 0.0, 2 * np.pi):
-            i0, i1 = np.searchsorted(th, [c - h + shift, c + h + shift])
-            if i1 > i0:
-                out.append(np.arange(i0, i1))
-        return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+        bounds = []
+        for a in np.atleast_1d(centre_angles).tolist():
+            c = (a + np.pi) % (2 * np.pi) - np.pi
+            for shift in (-2 * np.pi, 0.0, 2 * np.pi):
+                bounds += [c - h + shift, c + h + shift]
+        ij = th.searchsorted(bounds).tolist()
+        out = [np.arange(i0, i1) for i0, i1 in zip(ij[::2], ij[1::2], strict=True) if i1 > i0]
+        if not out:
+            return np.zeros(0, dtype=np.int64)
+        return out[0] if len(out) == 1 else np.concatenate(out)
 
     def box(self, points_w: np.ndarray, margin: int = 2) -> tuple[int, int, int, int]:
         """Image rectangle (v0, v1, u0, u1) that holds the projection of ``points_w`` (N,3)."""
-        T = self.cam.T_W_C
-        pc = (points_w - T[:3, 3]) @ T[:3, :3]
-        if np.any(pc[:, 2] <= 1e-3):  # something at or behind the camera: the whole image
-            return 0, self.cam.height, 0, self.cam.width
-        u = self.K.fx * pc[:, 0] / pc[:, 2] + self.K.cx
-        v = self.K.fy * pc[:, 1] / pc[:, 2] + self.K.cy
-        u0 = int(max(np.floor(u.min()) - margin, 0))
-        u1 = int(min(np.ceil(u.max()) + margin + 1, self.cam.width))
-        v0 = int(max(np.floor(v.min()) - margin, 0))
-        v1 = int(min(np.ceil(v.max()) + margin + 1, self.cam.height))
+        pc = (points_w - self._t) @ self._R
+        z = pc[:, 2]
+        H, W = self.cam.height, self.cam.width
+        if z.min() <= 1e-3:  # something at or behind the camera: the whole image
+            return 0, H, 0, W
+        K = self.K
+        u = K.fx * pc[:, 0] / z + K.cx
+        v = K.fy * pc[:, 1] / z + K.cy
+        u0 = max(math.floor(u.min()) - margin, 0)
+        u1 = min(math.ceil(u.max()) + margin + 1, W)
+        v0 = max(math.floor(v.min()) - margin, 0)
+        v1 = min(math.ceil(v.max()) + margin + 1, H)
         return v0, max(v1, v0), u0, max(u1, u0)
 
     def rect(self, per_pixel: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
@@ -246,29 +265,35 @@ class _CameraRays:
         self, box: tuple[int, int, int, int], a: np.ndarray, b: np.ndarray, rho: float
     ) -> np.ndarray:
         """Pixels of ``box`` within the image-space reach of a capsule (segment ab, radius rho)."""
-        T = self.cam.T_W_C
-        pc = (np.stack([a, b]) - T[:3, 3]) @ T[:3, :3]
+        pc = (np.stack([a, b]) - self._t) @ self._R
         z_near = pc[:, 2].min() - rho
         if z_near <= 1e-3:
             return self.box_pixels(box)
-        uv = np.column_stack(
-            [self.K.fx * pc[:, 0] / pc[:, 2] + self.K.cx, self.K.fy * pc[:, 1] / pc[:, 2] + self.K.cy]
-        )
-        reach = self.K.fx * rho / z_near + 1.5
+        K = self.K
+        uv = np.column_stack([K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy])
+        reach = K.fx * rho / z_near + 1.5
         v0, v1, u0, u1 = box
-        vv, uu = np.mgrid[v0:v1, u0:u1]
-        pu, pv = uu.ravel() - uv[0, 0], vv.ravel() - uv[0, 1]
+        # distances from the projected segment, by broadcasting a row of u against a column of v
+        pu = self.u_f[u0:u1] - uv[0, 0]
+        pv = (self.v_f[v0:v1] - uv[0, 1])[:, None]
         su, sv = uv[1] - uv[0]
         L2 = su * su + sv * sv
-        t = np.clip((pu * su + pv * sv) / L2, 0.0, 1.0) if L2 > 1e-12 else np.zeros(len(pu))
-        du, dv = pu - t * su, pv - t * sv
-        keep = du * du + dv * dv <= reach * reach
-        return (vv.ravel()[keep] * self.cam.width + uu.ravel()[keep]).astype(np.int64)
+        if L2 > 1e-12:
+            t = (pv * sv + pu * su) / L2
+            np.clip(t, 0.0, 1.0, out=t)
+        else:
+            t = np.zeros((len(pv), len(pu)))
+        du = pu - t * su
+        dv = pv - t * sv
+        du *= du
+        dv *= dv
+        du += dv
+        return self.pix[v0:v1, u0:u1][du <= reach * reach]
 
     def box_pixels(self, box: tuple[int, int, int, int]) -> np.ndarray:
         """Flat pixel indices of an image rectangle."""
         v0, v1, u0, u1 = box
-        return (np.arange(v0, v1)[:, None] * self.cam.width + np.arange(u0, u1)[None, :]).ravel()
+        return self.pix[v0:v1, u0:u1].ravel()
 
 
 def _edges(img: np.ndarray, jump: float) -> np.ndarray:
@@ -281,6 +306,11 @@ def _edges(img: np.ndarray, jump: float) -> np.ndarray:
     edge[:, 1:] |= jh
     edge[:, :-1] |= jh
     return edge
+
+
+def _dropout_odds(edge: np.ndarray, noise: DepthNoise) -> np.ndarray:
+    """Chance (float32) that a pixel has no return: on depth edges and a little anywhere."""
+    return (edge * np.float32(noise.edge_dropout) + np.float32(noise.random_dropout)).astype(np.float32)
 
 
 def _lut(rgb) -> np.ndarray:
@@ -382,6 +412,13 @@ class SimCameras:
         self._layers = None
         self._layers_for = None
         self._finger_scene = None
+        self._checked: ClayState | None = None
+        rho = self.finger.radius
+        self._finger_corners = (
+            np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float) * rho
+        )
+        self._marker_offsets = list(self.wheel.config.marker_angles.values())
+        self._marker_luts = [_LUTS[name] for name in self.wheel.config.marker_angles]
         self.nthreads = 1  # small casts: thread start-up costs more than it saves on 2 cores
         rng = np.random.default_rng(seed)
         npix = max(c.width * c.height for c in self.cameras)
@@ -394,6 +431,9 @@ class SimCameras:
     def _clay_scene(self, clay: ClayState):
         import open3d as o3d
 
+        if clay is self._checked and self._scene_key is not None:
+            return self._scene  # the very state checked last time: the same answer
+        self._checked = clay
         prof = clay.profile
         old = self._scene_key
         if (
@@ -447,17 +487,15 @@ class SimCameras:
             if hits[i] is not None:
                 tt, nn = hits[i]
                 p = cr.box_pixels(boxes[i])
-                closer = np.isfinite(tt) & (tt < depth[p])
+                closer = tt < depth[p]  # a miss is inf: never closer
                 q = p[closer]
                 depth[q] = tt[closer]
                 _paint(color, q, _LUTS["clay"], _shade(nn[closer], None))
-                valid, sigma, edge = self._fields(cr, depth, [boxes[i]], cr.bg_valid, cr.bg_sigma, cr.bg_edge)
+                valid, sigma, dropp = self._layer_fields(cr, depth, boxes[i])
             else:
-                valid, sigma, edge = cr.bg_valid, cr.bg_sigma, cr.bg_edge
+                valid, sigma, dropp = cr.bg_valid, cr.bg_sigma, cr.bg_dropp
             marker_ok = depth[cr.marker_px] >= cr.bg_depth[cr.marker_px]  # paint not hidden by clay
-            nz = cr.cam.noise
-            dropp = (edge * np.float32(nz.edge_dropout) + np.float32(nz.random_dropout)).astype(np.float32)
-            layers.append((depth, color, valid, sigma, edge, marker_ok, dropp))
+            layers.append(_Layer(depth, color, valid, sigma, dropp, marker_ok))
         self._layers = layers
 
     def render(
@@ -480,20 +518,10 @@ class SimCameras:
         if self._layers is None or self.scene_builds != builds or self._layers_for is not self._scene:
             self._refresh_layers()
             self._layers_for = self._scene
-        depth = {i: self._layers[i][0].copy() for i in sel}
-        color = {i: self._layers[i][1].copy() for i in sel}
-        for i in sel:  # markers turn with the wheel
-            cr = self._rays[i]
-            ok = self._layers[i][5]
-            for m, (name, a0) in enumerate(self.wheel.config.marker_angles.items()):
-                cand = cr.marker_candidates(wheel_angle + a0)
-                cand = cand[ok[cand]]
-                if len(cand) == 0:
-                    continue
-                ids = self.wheel.marker_at_angle(cr.marker_xy[cand], wheel_angle)
-                hit = cand[ids == m]
-                if len(hit):
-                    _paint(color[i], cr.marker_px[hit], _LUTS[name], cr.marker_shade[hit])
+        depth = {i: self._layers[i].depth.copy() for i in sel}
+        color = {i: self._layers[i].color.copy() for i in sel}
+        for i in sel:
+            self._paint_markers(i, color[i], wheel_angle)
         boxes: dict[int, list[tuple[int, int, int, int]]] = {i: [] for i in sel}
         if finger_pose is not None:
             self._draw_finger(finger_pose, sel, depth, color, boxes)
@@ -515,6 +543,19 @@ class SimCameras:
                 )
             )
         return frames
+
+    def _paint_markers(self, i: int, color: np.ndarray, wheel_angle: float) -> None:
+        """Paint the markers (they turn with the wheel) where the clay does not hide them."""
+        cr = self._rays[i]
+        cand = cr.marker_candidates([wheel_angle + a0 for a0 in self._marker_offsets])
+        cand = cand[self._layers[i].marker_ok[cand]]
+        if len(cand) == 0:
+            return
+        ids = self.wheel.marker_at_angle(cr.marker_xy[cand], wheel_angle)
+        for m, lut in enumerate(self._marker_luts):
+            hit = cand[ids == m]
+            if len(hit):
+                color[cr.marker_px[hit]] = lut[cr.marker_level[hit]]
 
     def _finger_mesh_scene(self):
         """The finger as a static mesh in its own frame F: rays are moved into F instead of the
@@ -548,73 +589,56 @@ class SimCameras:
         a = pose.position
         b = a + self.finger.length * R[:, 2]
         rho = self.finger.radius
-        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * rho
-        box = np.vstack([a + corners, b + corners])
-        pix, rays = {}, []
+        box = np.concatenate([a + self._finger_corners, b + self._finger_corners])
+        pix = {}
         for i in sel:
             cr = self._rays[i]
             boxes[i].append(cr.box(box))
             p = cr.near_segment(boxes[i][-1], a, b, rho)
-            if len(p) == 0:
-                continue
-            pix[i] = p
-            r = np.empty((len(p), 6), dtype=np.float32)
-            r[:, :3] = (cr.origin - a) @ R  # R^T (o - a)
-            r[:, 3:] = cr.dirs[p] @ R
-            rays.append(r)
-        if not rays:
+            if len(p):
+                pix[i] = p
+        if not pix:
             return
-        ans = self._finger_mesh_scene().cast_rays(o3d.core.Tensor(np.concatenate(rays)), nthreads=1)
+        rays = np.empty((sum(len(p) for p in pix.values()), 6), dtype=np.float32)
+        off = 0
+        for i, p in pix.items():
+            cr = self._rays[i]
+            rays[off : off + len(p), :3] = (cr.origin - a) @ R  # R^T (o - a)
+            rays[off : off + len(p), 3:] = cr.dirs[p] @ R
+            off += len(p)
+        ans = self._finger_mesh_scene().cast_rays(o3d.core.Tensor(rays), nthreads=1)
         th, nr = ans["t_hit"].numpy(), ans["primitive_normals"].numpy()
         off = 0
         for i, p in pix.items():
             k = len(p)
             tt, nn = th[off : off + k], nr[off : off + k]
             off += k
-            closer = np.isfinite(tt) & (tt < depth[i][p])
+            closer = tt < depth[i][p]  # a miss is inf: never closer
             q = p[closer]
             depth[i][q] = tt[closer]
             _paint(color[i], q, _LUTS["finger"], _shade(nn[closer] @ R.T, None))
 
     @staticmethod
-    def _fields(cr, z, boxes, valid0, sigma0, edge0, region=None):
-        """Validity, noise sigma and depth edges: the given base, recomputed inside ``boxes``.
-
-        With ``region`` (v0, v1, u0, u1) only that window is worked on and returned, as 2D arrays.
-        """
+    def _layer_fields(cr, z, box):
+        """Validity, noise sigma and dropout odds of the background with the clay's rectangle ``box``
+        recomputed from depth ``z`` (dropout at depth edges also in the ring of pixels around it)."""
         cam = cr.cam
         H, W = cam.height, cam.width
         nz = cam.noise
-        if region is not None:
-            r0, r1, c0, c1 = region
-            valid = valid0.reshape(H, W)[r0:r1, c0:c1].copy()
-            sigma = sigma0.reshape(H, W)[r0:r1, c0:c1].copy()
-            edge = edge0.reshape(H, W)[r0:r1, c0:c1].copy()
-            img = z.reshape(H, W)[r0:r1, c0:c1]
-            h, w = r1 - r0, c1 - c0
-            boxes = [(v0 - r0, v1 - r0, u0 - c0, u1 - c0) for v0, v1, u0, u1 in boxes]
-            H, W = h, w
-            valid, sigma, edge = valid.ravel(), sigma.ravel(), edge.ravel()
-        else:
-            valid = valid0.copy()
-            sigma = sigma0.copy()
-            edge = edge0.copy()
-            img = z.reshape(H, W)
+        valid, sigma, dropp = cr.bg_valid.copy(), cr.bg_sigma.copy(), cr.bg_dropp.copy()
+        v0, v1, u0, u1 = box
+        if v1 <= v0 or u1 <= u0:
+            return valid, sigma, dropp
+        img = z.reshape(H, W)
         vimg = valid.reshape(H, W)
-        for v0, v1, u0, u1 in boxes:
-            if v1 <= v0 or u1 <= u0:
-                continue
-            sub = img[v0:v1, u0:u1]
-            ok = np.isfinite(sub) & (sub >= cam.min_range) & (sub <= cam.max_range)
-            vimg[v0:v1, u0:u1] = ok
-            zs = np.where(ok, sub, 0.0)
-            sigma.reshape(H, W)[v0:v1, u0:u1] = nz.sigma(zs)
-            a0, a1, b0, b1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
-            grown = np.where(vimg[a0:a1, b0:b1], img[a0:a1, b0:b1], 0.0)
-            edge.reshape(H, W)[a0:a1, b0:b1] = _edges(grown, nz.edge_jump_m)
-        if region is not None:
-            return valid.reshape(H, W), sigma.reshape(H, W), edge.reshape(H, W)
-        return valid, sigma, edge
+        sub = img[v0:v1, u0:u1]
+        ok = np.isfinite(sub) & (sub >= cam.min_range) & (sub <= cam.max_range)
+        vimg[v0:v1, u0:u1] = ok
+        sigma.reshape(H, W)[v0:v1, u0:u1] = nz.sigma(np.where(ok, sub, 0.0))
+        a0, a1, b0, b1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
+        e = _edges(np.where(vimg[a0:a1, b0:b1], img[a0:a1, b0:b1], 0.0), nz.edge_jump_m)
+        dropp.reshape(H, W)[a0:a1, b0:b1] = _dropout_odds(e, nz)
+        return valid, sigma, dropp
 
     def _finish_depth(self, i: int, z: np.ndarray, boxes: list[tuple[int, int, int, int]]) -> np.ndarray:
         """Noise, dropout, range limits and quantisation to uint16 units of ``depth_scale``.
@@ -627,8 +651,10 @@ class SimCameras:
         H, W = cam.height, cam.width
         n = H * W
         nz = cam.noise
-        _, _, valid0, sigma0, edge0, _, dropp0 = self._layers[i]
+        L = self._layers[i]
+        valid0, sigma0, dropp0 = L.valid, L.sigma, L.dropp
         q = np.empty(n, dtype=np.float32)
+        noise = u = None
         if nz.enabled:
             off_n = int(self._rng.integers(0, len(self._bank_n) - n))
             off_u = int(self._rng.integers(0, len(self._bank_u) - n))
@@ -642,27 +668,44 @@ class SimCameras:
             q[:] = z
             keep = valid0.copy()
         for box in boxes:
-            v0, v1, u0, u1 = box
-            if v1 <= v0 or u1 <= u0:
-                continue
-            # the finger's rectangle, grown by a pixel for the edges around it
-            a0, a1, b0, b1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
-            g = (a0, a1, b0, b1)
-            valid, sigma, edge = self._fields(cr, z, [box], valid0, sigma0, edge0, region=g)
-            zi = z.reshape(H, W)[a0:a1, b0:b1]
-            if nz.enabled:
-                ni = noise.reshape(H, W)[a0:a1, b0:b1]
-                ui = u.reshape(H, W)[a0:a1, b0:b1]
-                qi = zi + sigma * ni
-                drop = (edge & (ui < nz.edge_dropout)) | (ui > 1.0 - nz.random_dropout)
-                ki = valid & ~drop
-            else:
-                qi, ki = zi, valid
-            q.reshape(H, W)[a0:a1, b0:b1] = qi
-            keep.reshape(H, W)[a0:a1, b0:b1] = ki
+            self._patch_box(i, z, box, q.reshape(H, W), keep.reshape(H, W), noise, u)
         q *= 1.0 / cam.depth_scale
         q += 0.5
         np.clip(q, 1, 65535, out=q)
         out = q.astype(np.uint16)
-        out[~keep] = 0
-        return out.reshape(cam.height, cam.width)
+        out *= keep  # no return: 0
+        return out.reshape(H, W)
+
+    def _patch_box(self, i, z, box, q, keep, noise, u) -> None:
+        """Depth and keep mask inside one finger rectangle (grown by a pixel for the edges around
+        it), from validity, sigma and depth edges recomputed there. ``q``, ``keep``: (H, W) views."""
+        v0, v1, u0, u1 = box
+        if v1 <= v0 or u1 <= u0:
+            return
+        cr = self._rays[i]
+        cam = cr.cam
+        H, W = cam.height, cam.width
+        nz = cam.noise
+        L = self._layers[i]
+        valid0, sigma0 = L.valid, L.sigma
+        a0, a1, b0, b1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
+        zi = z.reshape(H, W)[a0:a1, b0:b1]
+        iv0, iv1, iu0, iu1 = v0 - a0, v1 - a0, u0 - b0, u1 - b0  # the box inside the grown window
+        sub = zi[iv0:iv1, iu0:iu1]
+        ok = np.isfinite(sub) & (sub >= cam.min_range) & (sub <= cam.max_range)
+        valid = valid0.reshape(H, W)[a0:a1, b0:b1].copy()
+        valid[iv0:iv1, iu0:iu1] = ok
+        if not nz.enabled:
+            q[a0:a1, b0:b1] = zi
+            keep[a0:a1, b0:b1] = valid
+            return
+        sigma = sigma0.reshape(H, W)[a0:a1, b0:b1].copy()
+        sigma[iv0:iv1, iu0:iu1] = nz.sigma(np.where(ok, sub, 0.0))
+        edge = _edges(np.where(valid, zi, 0.0), nz.edge_jump_m)
+        ni = noise.reshape(H, W)[a0:a1, b0:b1]
+        ui = u.reshape(H, W)[a0:a1, b0:b1]
+        sigma *= ni
+        sigma += zi
+        q[a0:a1, b0:b1] = sigma
+        drop = (edge & (ui < nz.edge_dropout)) | (ui > 1.0 - nz.random_dropout)
+        keep[a0:a1, b0:b1] = valid & ~drop

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ropotter_core.cell.cameras import CameraConfig, SimCameras, default_cameras
-from ropotter_core.cell.clay import ClayConfig, ClayModel, ClayState
+from ropotter_core.cell.clay import ClayConfig, ClayModel, ClayState, finger_segment
 from ropotter_core.cell.wheel import Wheel, WheelConfig
 from ropotter_core.types import CameraFrame, FingerGeometry, Pose
 
@@ -80,7 +80,7 @@ class Cell:
             raise ValueError(f"finger_pose must be a Pose or None, got {type(pose).__name__}")
         if not (np.all(np.isfinite(pose.position)) and np.all(np.isfinite(pose.quat_wxyz))):
             raise ValueError("finger_pose must be finite")
-        a, b = self.config.finger.segment(pose)
+        a, b = finger_segment(self.config.finger, pose)
         low = min(a[2], b[2]) - self.config.finger.radius
         if low < -1e-9:
             raise ValueError(

@@ -526,8 +526,8 @@ class ClayModel:
         """Carve the volume the finger sweeps around the axis moving from ``pose_from`` to ``pose_to``."""
         if pose_from is None:
             pose_from = pose_to
-        a0, a1 = _segment(finger, pose_from)
-        b0, b1 = _segment(finger, pose_to)
+        a0, a1 = finger_segment(finger, pose_from)
+        b0, b1 = finger_segment(finger, pose_to)
         for name, pts in (("pose_from", (a0, a1)), ("pose_to", (b0, b1))):
             low = min(pts[0][2], pts[1][2]) - finger.radius
             if low < -1e-9:
@@ -860,7 +860,7 @@ class ClayModel:
         self.version += 1
 
 
-def _segment(finger: FingerGeometry, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+def finger_segment(finger: FingerGeometry, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     """``FingerGeometry.segment`` without building a scipy Rotation (this runs every tick)."""
     w, x, y, z = pose.quat_wxyz
     axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
