@@ -259,7 +259,6 @@ class CellService:
         self._browser: Any = None
         self._input: Any = None  # app.local_input.ConsoleInput: the browser or the local devices
         self._perception: Any = None
-        self._estimator: Any = None
         self._policy: Any = None
         self._in_loop: queue.Queue = queue.Queue()  # commands run in the loop thread between ticks
         self._last_obs: Any = None
@@ -378,7 +377,12 @@ class CellService:
         )
         self._loop.on_tick(self._on_tick)
         if self.available("perception"):
-            self._perception = P["perception"]["Perception"](P["perception"]["PerceptionConfig"](finger=finger))
+            from ropotter_core.session import TickPerception
+
+            rate = self._cell.config.wheel.rate_hz if self._cell is not None else 3.0
+            # the same heavy half of a tick as a headless Session: recordings here match demonstrations
+            self._perception = TickPerception(finger, rate, kinematics=getattr(backend, "kin", None),
+                                              estimator=self.available("estimator"))
 
     def stop(self) -> None:
         if self._loop is not None:
@@ -492,56 +496,46 @@ class CellService:
 
     # ----------------------------------------------------------------- perception & co (worker thread)
     def _pipeline(self, rec: Any) -> None:
-        """One tick's heavy half, in tick order: perception of its frames (-> observation, mesh, policy),
-        then the recorder row with the observation that tick delivered."""
+        """One tick's heavy half (session.TickPerception, in tick order): perception of its frames with
+        the finger at each frame's time -> observation -> mesh -> policy, then the recorder row."""
         ct = rec.cell
         if self._cameras is not None:
             frames = tuple(self._cameras.frames(rec.t_actual))
         else:
             frames = tuple(ct.frames) if ct is not None else ()
-        obs = self._perceive(frames, rec.state.finger_pose) if frames and self._perception is not None else None
+        tp = self._perception
+        if tp is None:  # no perception: still record the arm and the raw frames
+            from ropotter_core.session import PerceivedTick, record_tick
+
+            posed = tuple((f, rec.state.finger_pose) for f in frames)
+            record_tick(self._recorder, rec, PerceivedTick(posed, (), None, None), None)
+            return
+        mesh_was_up = tp.mesh is not None and tp.mesh.estimator is not None
+        p = tp.process(rec, frames)
+        if self.want_raw and frames:
+            raw = [fr.to_points(stride=2) for fr in frames]
+            with self._lock:
+                self._scene = replace(
+                    self._scene, frames_version=self._scene.frames_version + 1,
+                    raw_points=np.concatenate([r[0] for r in raw]), raw_colors=np.concatenate([r[1] for r in raw]),
+                )
+        if p.observation is not None:
+            if tp.mesh is not None and p.mesh is None and not mesh_was_up and tp.mesh.last_error:
+                self._error(f"mesh init: {tp.mesh.last_error}")  # too few points yet: tried again next turn
+            elif p.mesh is not None and not p.mesh.ok:
+                self._error(f"mesh step: {', '.join(p.mesh.flags)}")
+            self._on_observation(p.observation)
         r = self._recorder
+        tp.record(r, rec, p)
         if r is not None and r.recording:
-            gt = None
-            if ct is not None:
-                gt = (float(ct.clay.outer_diameter), float(ct.clay.height))
-            wa = self._perception.wheel_angle if self._perception is not None else None
-            r.record(
-                rec.t_actual, rec.state.finger_pose, rec.state.q, rec.command.pose if rec.command else None,
-                source=rec.source or "", t_scheduled=rec.t_scheduled, joint_dq=rec.state.dq, overrun=rec.overrun,
-                wheel_angle=wa, observation=obs, frames=[(f, rec.state.finger_pose) for f in frames],
-                ground_truth=gt,
-            )
             with self._lock:
                 self._recording["ticks"] = r.ticks
 
-    def _perceive(self, frames: tuple, finger_pose: Any) -> Any:
-        raw: list[tuple[np.ndarray, np.ndarray]] = []
-        last_obs = None
-        for fr in frames:
-            res = self._perception.process(fr, finger_pose)
-            if self.want_raw:
-                raw.append(fr.to_points(stride=2))
-            obs = res.observation
-            if obs is not None:
-                obs = self._on_observation(obs)
-                last_obs = obs
-        if raw:
-            pts = np.concatenate([p for p, _ in raw])
-            cols = np.concatenate([c for _, c in raw])
-            with self._lock:
-                self._scene = replace(
-                    self._scene, frames_version=self._scene.frames_version + 1, raw_points=pts, raw_colors=cols
-                )
-        return last_obs
-
-    def _on_observation(self, obs: Any) -> Any:
+    def _on_observation(self, obs: Any) -> None:
+        """A new merged observation (mesh attached): to the scene, and to the policy during a rollout."""
         cs = obs.cross_section
         if cs is not None and obs.cross_section_mask is not None:
             cs = cs[np.asarray(obs.cross_section_mask, bool)]
-        # the estimate travels on the observation (mesh_vertices/faces): the recorder and a
-        # mesh-encoder policy read it there, as in a headless Session
-        obs = self._update_mesh(obs)
         with self._lock:
             self._observations += 1
             sc = replace(self._scene, obs_version=self._scene.obs_version + 1, points=obs.points, cross_section=cs)
@@ -553,29 +547,6 @@ class CellService:
         if self._rollout["active"]:
             self._act(obs)
         self._notify()
-        return obs
-
-    def _update_mesh(self, obs: Any) -> Any:
-        """RoPotter-Mesh (session.MeshTracker, the one every path uses: the observation's dense
-        cross-section): M0 from the first usable section, then one step per observation; returns the
-        observation with the mesh attached. Frames here carry the tick's measured finger pose, the
-        forward kinematics of its joint angles, so the observation's pose is the finger of Algorithm 1."""
-        if not self.available("estimator") or obs.cross_section is None:
-            return obs
-        if self._estimator is None:
-            from ropotter_core.session import MeshTracker
-
-            self._estimator = MeshTracker(self._finger)
-        tracker = self._estimator
-        first = tracker.estimator is None
-        out, est = tracker.update(obs)
-        if est is None:
-            if first and tracker.last_error:  # too few points yet (e.g. the first turn): try the next one
-                self._error(f"mesh init: {tracker.last_error}")
-            return obs
-        if not est.ok:
-            self._error(f"mesh step: {', '.join(est.flags)}")
-        return out
 
     def _act(self, obs: Any) -> None:
         """One policy call on a fresh observation; the chunk's due times are on the loop's clock."""
@@ -805,7 +776,6 @@ class CellService:
             raise err[0]
         with self._lock:
             self._task, self._mass = task, float(mass_kg)
-            self._estimator = None
             self._scene = replace(self._scene, points=None, cross_section=None, mesh_vertices=None, mesh_faces=None)
         self._notify()
 
@@ -858,6 +828,10 @@ class CellService:
                 self._recorder = self._pieces["recorder"]["Recorder"](path, frames=self.config.record_frames)
             with self._lock:
                 task, mass = self._task, self._mass
+            if self._perception is not None:
+                # a take is self-contained, like a demonstration from its lump: perception's merge and
+                # RoPotter-Mesh start afresh at its first tick, so `ropotter replay` reproduces it exactly
+                self._perception.reset()
             self._recorder.start(
                 task, mass, operator=client or "", source="browser", goal=TASKS[task],
                 extra={"console": True, "robot": self.config.robot, "cameras": self.config.cameras},

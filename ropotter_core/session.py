@@ -204,6 +204,92 @@ class MeshTracker:
                                    flags=flags), est
 
 
+@dataclass(frozen=True)
+class PerceivedTick:
+    """What the heavy half of one tick made of its camera frames."""
+
+    frames: tuple[tuple[CameraFrame, Pose | None], ...]  # each frame with the finger at the frame's time
+    results: tuple[Any, ...]  # perception.FrameResult per frame
+    observation: Observation | None  # a new merged observation (mesh attached when tracked), else None
+    mesh: Any | None  # estimator.MeshEstimate of that observation
+
+
+class TickPerception:
+    """The heavy half of a tick, one implementation for the headless Session and the console's worker.
+
+    Robot-state history -> perception of each frame with the finger at the frame's own time -> a merged
+    observation once per revolution -> RoPotter-Mesh (joint angles at the observation's time) -> the
+    recorder row. The console runs it off its real-time loop thread; a headless Session inline. Keeping
+    one copy is what makes a console recording, a demonstration and a replay see the same observations.
+    """
+
+    def __init__(self, finger: Any, wheel_rate_hz: float, kinematics: Any = None, estimator: bool = True) -> None:
+        from ropotter_core.perception import Perception, PerceptionConfig
+
+        self.finger = finger
+        self.estimator = estimator
+        # the kinematics the arm's reported finger pose comes from: frames and the estimator get the
+        # finger by its forward kinematics of the joint angles (none: poses only)
+        self.kin = kinematics if callable(getattr(kinematics, "finger_pose", None)) else None
+        self.perception = Perception(PerceptionConfig(finger=finger, expected_rate_hz=wheel_rate_hz))
+        self.history = StateHistory(fk=self.kin.finger_pose if self.kin is not None else None)
+        self.mesh: MeshTracker | None = None
+        self.observations = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the lump: perception's merge and angle, the state history, the mesh."""
+        self.perception.reset()
+        self.history.clear()
+        self.mesh = MeshTracker(self.finger, kinematics=self.kin) if self.estimator else None
+        self.observations = 0
+
+    @property
+    def wheel_angle(self) -> float | None:
+        return self.perception.wheel_angle
+
+    def process(self, rec: Any, frames: tuple[CameraFrame, ...] | list[CameraFrame]) -> PerceivedTick:
+        """One tick's frames (``rec`` is the loop's TickRecord; frames may come from the cell or cameras)."""
+        st = rec.state
+        self.history.add(rec.t_actual, st.finger_pose, st.q if self.kin is not None else None)
+        posed: list[tuple[CameraFrame, Pose | None]] = []
+        results = []
+        new_obs = None
+        mesh = None
+        for fr in frames:
+            pose = self.history.pose_at(fr.t)
+            posed.append((fr, pose))
+            res = self.perception.process(fr, pose)
+            results.append(res)
+            if res.observation is not None:
+                self.observations += 1
+                new_obs, mesh = res.observation, None
+                if self.mesh is not None:
+                    new_obs, mesh = self.mesh.update(new_obs, q=self.history.q_at(new_obs.t))
+        return PerceivedTick(tuple(posed), tuple(results), new_obs, mesh)
+
+    def record(self, recorder: Any, rec: Any, perceived: PerceivedTick) -> None:
+        """The recorder row of this tick (a no-op unless a take is being recorded)."""
+        record_tick(recorder, rec, perceived, self.wheel_angle)
+
+
+def record_tick(recorder: Any, rec: Any, perceived: PerceivedTick, wheel_angle: float | None) -> None:
+    """One recorder row from a loop TickRecord and what perception made of its frames (no-op unless a
+    take is being recorded); the simulator's truth rides along only as the success label's evidence."""
+    if recorder is None or not getattr(recorder, "recording", False):
+        return
+    st, ct = rec.state, rec.cell
+    gt = (float(ct.clay.outer_diameter), float(ct.clay.height)) if ct is not None else None
+    recorder.record(
+        rec.t_actual, st.finger_pose, st.q,
+        rec.command.pose if rec.command is not None else None,
+        source=rec.command.source if rec.command is not None else (rec.source or ""),
+        t_scheduled=rec.t_scheduled, joint_dq=st.dq, overrun=rec.overrun,
+        wheel_angle=wheel_angle, observation=perceived.observation, frames=list(perceived.frames),
+        ground_truth=gt,
+    )
+
+
 class Session:
     """Cell + arm + safety + control loop + perception + estimator + recorder + an input or policy."""
 
@@ -219,7 +305,6 @@ class Session:
     ) -> None:
         from ropotter_core.cell import Cell, CellConfig
         from ropotter_core.cell.cameras import DepthNoise, default_cameras
-        from ropotter_core.perception import Perception, PerceptionConfig
         from ropotter_core.robot import FR3Kinematics, KinematicSimBackend
 
         self.config = config or SessionConfig()
@@ -231,20 +316,12 @@ class Session:
         self.finger = cell.config.finger
         self.kin = kinematics or FR3Kinematics(finger=self.finger)
         self.backend = backend or KinematicSimBackend(self.kin, velocity_scale=1.0, max_acceleration=20.0)
-        self.perception = Perception(PerceptionConfig(finger=self.finger,
-                                                      expected_rate_hz=cell.config.wheel.rate_hz))
+        self.heavy = TickPerception(self.finger, cell.config.wheel.rate_hz,
+                                    kinematics=getattr(self.backend, "kin", None), estimator=c.estimator)
         self.input = input_source
         self.policy = policy
         self.recorder = recorder
-        # the kinematics the arm's reported finger pose comes from: frames and the estimator get the
-        # finger by its forward kinematics of the joint angles (none: poses only)
-        self.state_kin = getattr(self.backend, "kin", None)
-        if not callable(getattr(self.state_kin, "finger_pose", None)):
-            self.state_kin = None
-        self.history = StateHistory(fk=self.state_kin.finger_pose if self.state_kin is not None else None)
-        self.mesh: MeshTracker | None = None
         self.last_observation: Observation | None = None
-        self.observations = 0
         self.on_observation: list[Callable[[Observation], None]] = []
         self.loop = None
         self.reset()
@@ -267,11 +344,9 @@ class Session:
         if hasattr(self.backend, "reset"):
             q = self.kin.ik(start, getattr(self.backend, "q", None)).q
             self.backend.reset(q)
-        self.perception.reset()
-        self.history.clear()
-        self.mesh = MeshTracker(self.finger, kinematics=self.state_kin) if c.estimator else None
+        self.heavy.estimator = c.estimator
+        self.heavy.reset()
         self.last_observation = None
-        self.observations = 0
         self.loop = ControlLoop(self.backend, cell=self.cell, input_source=self.input,
                                 safety=SafetyLayer(finger=self.finger), rate_hz=c.rate_hz, clock=c.clock)
         if hasattr(self.input, "reset"):
@@ -283,45 +358,31 @@ class Session:
         self.input = source
         self.loop.set_input(source)
 
+    # ------------------------------------------------------------------ the heavy half's parts
+    @property
+    def perception(self) -> Any:
+        return self.heavy.perception
+
+    @property
+    def history(self) -> StateHistory:
+        return self.heavy.history
+
+    @property
+    def mesh(self) -> MeshTracker | None:
+        return self.heavy.mesh
+
+    @property
+    def observations(self) -> int:
+        return self.heavy.observations
+
     # ------------------------------------------------------------------ one tick
     def tick(self) -> SessionTick:
         rec = self.loop.tick()
-        st = rec.state
-        self.history.add(rec.t_actual, st.finger_pose, st.q if self.state_kin is not None else None)
-        ct = rec.cell
-        frames: list[tuple[CameraFrame, Pose | None]] = []
-        results = []
-        new_obs = None
-        mesh = None
-        if ct is not None:
-            for fr in ct.frames:
-                pose = self.history.pose_at(fr.t)
-                frames.append((fr, pose))
-                res = self.perception.process(fr, pose)
-                results.append(res)
-                if res.observation is not None:
-                    new_obs, mesh = self._estimate(res.observation)
-        if new_obs is not None:
-            self._deliver(new_obs, st.finger_pose, rec.t_actual)
-        if self.recorder is not None and getattr(self.recorder, "recording", False):
-            gt = None
-            if ct is not None:
-                gt = (float(ct.clay.outer_diameter), float(ct.clay.height))
-            self.recorder.record(
-                rec.t_actual, st.finger_pose, st.q,
-                rec.command.pose if rec.command is not None else None,
-                source=rec.command.source if rec.command is not None else (rec.source or ""),
-                t_scheduled=rec.t_scheduled, joint_dq=st.dq, overrun=rec.overrun,
-                wheel_angle=self.perception.wheel_angle, observation=new_obs, frames=frames,
-                ground_truth=gt,
-            )
-        return SessionTick(rec, tuple(frames), tuple(results), new_obs, mesh, self.perception.wheel_angle)
-
-    def _estimate(self, obs: Observation) -> tuple[Observation, Any]:
-        self.observations += 1
-        if self.mesh is None:
-            return obs, None
-        return self.mesh.update(obs, q=self.history.q_at(obs.t))
+        p = self.heavy.process(rec, rec.cell.frames if rec.cell is not None else ())
+        if p.observation is not None:
+            self._deliver(p.observation, rec.state.finger_pose, rec.t_actual)
+        self.heavy.record(self.recorder, rec, p)
+        return SessionTick(rec, p.frames, p.results, p.observation, p.mesh, self.heavy.wheel_angle)
 
     def _deliver(self, obs: Observation, pose: Pose, t: float) -> None:
         self.last_observation = obs

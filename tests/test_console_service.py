@@ -211,3 +211,21 @@ def test_observations_carry_the_mesh_from_the_dense_cross_section(svc):
     assert obs.mesh_faces is not None and obs.mesh_faces.max() < len(obs.mesh_vertices)
     assert len(section_points(obs)) > len(slab_points(obs.points)[0])
     assert not [e for e in svc.state_dict()["errors"] if "no wheel-attached bottom row" in e]
+
+
+def test_a_console_recording_replays_headless_without_drift(svc):
+    """The console's ticks go through the same heavy half as a headless Session (session.TickPerception):
+    a take recorded here, with its raw frames, replays through a fresh perception + RoPotter-Mesh with
+    every merged observation identical to what the console recorded."""
+    if not (svc.available("recorder") and svc.available("perception") and svc.config.record_frames):
+        pytest.skip("recorder, perception or frame recording not in this build")
+    from ropotter_core.data import EpisodeStore
+    from ropotter_core.data.replay import replay_episode
+
+    obs0 = svc.state_dict().get("observations", svc._observations)
+    name = svc.start_recording("replay_me", "op")
+    wait_until(lambda: svc._observations >= (obs0 or 0) + 3, 120, what="three observations while recording")
+    svc.stop_recording("op")
+    rep = replay_episode(EpisodeStore.open(svc.config.sessions_dir / name, "r"), 0, finger=svc.finger_geometry())
+    assert rep.mode == "frames" and rep.n_obs_recorded >= 2
+    assert rep.identical, rep.diffs
