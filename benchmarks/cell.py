@@ -4,13 +4,23 @@ There is no external reference for the clay model. For the cameras the reference
 the same rays (every pixel of both cameras) into one prebuilt scene holding the same clay mesh plus
 the wheel and finger as meshes: the raw cost a straightforward ray-cast renderer pays per frame
 before any noise or colour. Our renderer casts only what can change and reuses the rest.
+
+``--against REV`` also times the whole cell of another revision of ``ropotter_core`` (extracted with
+``git archive`` into a temporary folder, nothing in the checkout changes) side by side with ours:
+rounds alternate ours / theirs in fresh processes, so both see the same machine load, and the
+medians and their ratio are reported (wall and CPU time). On a shared machine compare the CPU figures.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -23,6 +33,94 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=60.0, help="length of the scripted bowl trajectory, s")
     p.add_argument("--frames", type=int, default=40, help="camera renders to time")
     p.add_argument("--dt", type=float, default=0.04, help="control tick, s")
+    p.add_argument(
+        "--against", default=None, help="git revision whose cell to time side by side (e.g. HEAD~1)"
+    )
+    p.add_argument("--rounds", type=int, default=3, help="alternating ours / theirs rounds with --against")
+
+
+def _cell_loop(task: str, mass: float, seconds: float, dt: float, progress: bool = True) -> dict:
+    """The whole cell (clay + both cameras at 25 Hz) over the scripted bowl, against the clock."""
+    from tqdm import tqdm
+
+    from ropotter_core.cell import Cell, CellConfig, ClayConfig, bowl_trajectory
+
+    cfg = CellConfig(clay=ClayConfig(mass_kg=mass))
+    traj = bowl_trajectory(task, cfg.clay, cfg.finger, duration=seconds)
+    n_ticks = int(round(seconds / dt))
+    poses = [traj(i * dt) for i in range(n_ticks + 1)]
+    cell = Cell(cfg)
+    n_frames = 0
+    t0, c0 = time.perf_counter(), time.process_time()
+    for i in tqdm(range(1, n_ticks + 1), desc="cell", leave=False, disable=not progress):
+        n_frames += len(cell.step(dt, poses[i]).frames)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    st = cell.clay_state()
+    return {
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "n_ticks": n_ticks,
+        "frames": n_frames,
+        "scene_builds": cell.cameras.scene_builds,
+        "outer_diameter": st.outer_diameter,
+        "height": st.height,
+        "wall_thickness": st.wall_thickness,
+        "collapsed": st.collapsed,
+    }
+
+
+def _loop_in_subprocess(pythonpath: str, args: argparse.Namespace) -> dict:
+    code = (
+        "import json, sys; from benchmarks.cell import _cell_loop; "
+        f"print(json.dumps(_cell_loop({args.task!r}, {args.mass!r}, {args.seconds!r}, {args.dt!r}, False)))"
+    )
+    env = dict(os.environ, PYTHONPATH=pythonpath)
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"cell loop failed under PYTHONPATH={pythonpath}: {out.stderr.strip()[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _against(args: argparse.Namespace) -> dict:
+    """Ours and revision ``args.against`` alternately in fresh processes; medians and ratios."""
+    from tqdm import tqdm
+
+    root = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory(prefix="ropotter-bench-") as tmp:
+        arch = subprocess.run(
+            ["git", "archive", "--format=tar", args.against, "ropotter_core"], cwd=root, capture_output=True
+        )
+        if arch.returncode != 0:
+            raise ValueError(f"--against {args.against!r}: {arch.stderr.decode().strip()}")
+        subprocess.run(["tar", "-x", "-C", tmp], input=arch.stdout, check=True)
+        ours, theirs = [], []
+        for _ in tqdm(range(args.rounds), desc=f"ours vs {args.against}", leave=False):
+            ours.append(_loop_in_subprocess(str(root), args))
+            theirs.append(_loop_in_subprocess(os.pathsep.join([tmp, str(root)]), args))
+    sim = ours[0]["n_ticks"] * args.dt
+
+    def med(runs: list[dict], key: str) -> float:
+        return float(np.median([r[key] for r in runs]))
+
+    return {
+        "rev": args.against,
+        "rounds": args.rounds,
+        "ours_realtime_factor": sim / med(ours, "wall_s"),
+        "ours_realtime_factor_cpu": sim / med(ours, "cpu_s"),
+        "their_realtime_factor": sim / med(theirs, "wall_s"),
+        "their_realtime_factor_cpu": sim / med(theirs, "cpu_s"),
+        "cpu_speedup": med(theirs, "cpu_s") / med(ours, "cpu_s"),
+        "wall_speedup": med(theirs, "wall_s") / med(ours, "wall_s"),
+        "ours_cpu_ms_per_tick": [1e3 * r["cpu_s"] / r["n_ticks"] for r in ours],
+        "their_cpu_ms_per_tick": [1e3 * r["cpu_s"] / r["n_ticks"] for r in theirs],
+        "same_clay": all(
+            abs(o[k] - t[k]) < 1e-9
+            for o, t in zip(ours, theirs, strict=True)
+            for k in ("outer_diameter", "height")
+        ),
+        "same_scene_builds": ours[0]["scene_builds"] == theirs[0]["scene_builds"],
+    }
 
 
 def _reference_scene(state, cams, finger, finger_pose):
@@ -51,8 +149,8 @@ def run(args: argparse.Namespace) -> dict:
 
     from ropotter_core.cell import Cell, CellConfig, ClayConfig, ClayModel, bowl_trajectory
 
-    if not (args.mass > 0 and args.seconds >= 20 and args.frames >= 1 and args.dt > 0):
-        raise ValueError("need --mass > 0, --seconds >= 20, --frames >= 1, --dt > 0")
+    if not (args.mass > 0 and args.seconds >= 20 and args.frames >= 1 and args.dt > 0 and args.rounds >= 1):
+        raise ValueError("need --mass > 0, --seconds >= 20, --frames >= 1, --dt > 0, --rounds >= 1")
     clay_cfg = ClayConfig(mass_kg=args.mass)
     cfg = CellConfig(clay=clay_cfg)
     finger = cfg.finger
@@ -106,15 +204,9 @@ def run(args: argparse.Namespace) -> dict:
     ref_ms = 1e3 * float(np.median(t_ref))
 
     # 3) the whole cell: clay + both cameras at 25 Hz, against the clock
-    cell = Cell(cfg)
-    n_frames = 0
-    t0, c0 = time.perf_counter(), time.process_time()
-    for i in tqdm(range(1, n_ticks + 1), desc="cell", leave=False):
-        n_frames += len(cell.step(args.dt, poses[i]).frames)
-    wall_cell = time.perf_counter() - t0
-    cpu_cell = time.process_time() - c0
+    loop = _cell_loop(args.task, args.mass, args.seconds, args.dt)
+    wall_cell, cpu_cell, n_frames = loop["wall_s"], loop["cpu_s"], loop["frames"]
     rtf = (n_ticks * args.dt) / wall_cell
-    final = cell.clay_state()
 
     result = {
         "task": args.task,
@@ -133,11 +225,11 @@ def run(args: argparse.Namespace) -> dict:
         "realtime_factor_cpu": (n_ticks * args.dt) / cpu_cell,
         "cell_tick_ms": 1e3 * wall_cell / n_ticks,
         "frames_rendered": n_frames,
-        "clay_scene_builds": cell.cameras.scene_builds,
-        "final_outer_diameter_mm": 1e3 * final.outer_diameter,
-        "final_height_mm": 1e3 * final.height,
-        "final_wall_thickness_mm": 1e3 * final.wall_thickness,
-        "collapsed": final.collapsed,
+        "clay_scene_builds": loop["scene_builds"],
+        "final_outer_diameter_mm": 1e3 * loop["outer_diameter"],
+        "final_height_mm": 1e3 * loop["height"],
+        "final_wall_thickness_mm": 1e3 * loop["wall_thickness"],
+        "collapsed": loop["collapsed"],
         "load_average_1min": os.getloadavg()[0],
         "note": "wall-clock figures count time lost to other processes; *_cpu use this process's CPU time",
         "targets": {
@@ -151,4 +243,6 @@ def run(args: argparse.Namespace) -> dict:
             "realtime_factor": rtf >= TARGETS["realtime_factor"],
         },
     }
+    if args.against:
+        result["against"] = _against(args)
     return result

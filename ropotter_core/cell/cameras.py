@@ -132,7 +132,10 @@ def default_cameras(
 
 
 class _Layer(NamedTuple):
-    """One camera's background + clay, cast once per clay scene: what every frame starts from."""
+    """One camera's background + clay, cast once per clay scene: what every frame starts from.
+
+    Updated in place when the clay changes (only the clay's rectangle); frames never write into it.
+    """
 
     depth: np.ndarray  # (HW,) float32, m along z_C; inf: no surface
     color: np.ndarray  # (HW, 3) uint8
@@ -140,6 +143,7 @@ class _Layer(NamedTuple):
     sigma: np.ndarray  # (HW,) float32 depth noise sigma, m
     dropp: np.ndarray  # (HW,) float32 chance of no return (depth edges, random)
     marker_ok: np.ndarray  # per marker_px: the wheel's paint is not hidden by clay
+    window: list  # [(v0, v1, u0, u1) or None]: where the clay's rectangle last changed the layer
 
 
 class _CameraRays:
@@ -467,7 +471,6 @@ class SimCameras:
         import open3d as o3d
 
         n = len(self._rays)
-        layers = []
         boxes = [self._rays[i].box(self._clay_box) if self._scene is not None else None for i in range(n)]
         hits = [None] * n
         if self._scene is not None:
@@ -480,23 +483,45 @@ class SimCameras:
                     k = (boxes[i][1] - boxes[i][0]) * (boxes[i][3] - boxes[i][2])
                     hits[i] = (th[off : off + k], nr[off : off + k])
                     off += k
+        if self._layers is None:
+            self._layers = [
+                _Layer(
+                    cr.bg_depth.copy(), cr.bg_color.copy(), cr.bg_valid.copy(), cr.bg_sigma.copy(),
+                    cr.bg_dropp.copy(), np.ones(len(cr.marker_px), dtype=bool), [None],
+                )
+                for cr in self._rays
+            ]  # fmt: skip
         for i in range(n):
-            cr = self._rays[i]
-            depth = cr.bg_depth.copy()
-            color = cr.bg_color.copy()
+            cr, L = self._rays[i], self._layers[i]
+            self._restore_background(cr, L)
             if hits[i] is not None:
                 tt, nn = hits[i]
                 p = cr.box_pixels(boxes[i])
-                closer = tt < depth[p]  # a miss is inf: never closer
+                closer = tt < L.depth[p]  # a miss is inf: never closer
                 q = p[closer]
-                depth[q] = tt[closer]
-                _paint(color, q, _LUTS["clay"], _shade(nn[closer], None))
-                valid, sigma, dropp = self._layer_fields(cr, depth, boxes[i])
-            else:
-                valid, sigma, dropp = cr.bg_valid, cr.bg_sigma, cr.bg_dropp
-            marker_ok = depth[cr.marker_px] >= cr.bg_depth[cr.marker_px]  # paint not hidden by clay
-            layers.append(_Layer(depth, color, valid, sigma, dropp, marker_ok))
-        self._layers = layers
+                L.depth[q] = tt[closer]
+                _paint(L.color, q, _LUTS["clay"], _shade(nn[closer], None))
+                L.window[0] = self._layer_fields(cr, L, boxes[i])
+            L.marker_ok[:] = L.depth[cr.marker_px] >= cr.bg_depth[cr.marker_px]  # paint not hidden by clay
+
+    @staticmethod
+    def _restore_background(cr: _CameraRays, L: _Layer) -> None:
+        """Undo the last clay rectangle in the layer (its window of changed pixels) back to the
+        background, so a clay change rewrites only what the clay covers instead of whole images."""
+        win = L.window[0]
+        if win is None:
+            return
+        a0, a1, b0, b1 = win
+        H, W = cr.cam.height, cr.cam.width
+        for dst, src in (
+            (L.depth, cr.bg_depth),
+            (L.valid, cr.bg_valid),
+            (L.sigma, cr.bg_sigma),
+            (L.dropp, cr.bg_dropp),
+        ):
+            dst.reshape(H, W)[a0:a1, b0:b1] = src.reshape(H, W)[a0:a1, b0:b1]
+        L.color.reshape(H, W, 3)[a0:a1, b0:b1] = cr.bg_color.reshape(H, W, 3)[a0:a1, b0:b1]
+        L.window[0] = None
 
     def render(
         self,
@@ -518,18 +543,17 @@ class SimCameras:
         if self._layers is None or self.scene_builds != builds or self._layers_for is not self._scene:
             self._refresh_layers()
             self._layers_for = self._scene
-        depth = {i: self._layers[i].depth.copy() for i in sel}
         color = {i: self._layers[i].color.copy() for i in sel}
         for i in sel:
             self._paint_markers(i, color[i], wheel_angle)
-        boxes: dict[int, list[tuple[int, int, int, int]]] = {i: [] for i in sel}
+        finger: dict[int, tuple] = {}  # camera -> (box, pixels, depth) of the finger where it is nearest
         if finger_pose is not None:
-            self._draw_finger(finger_pose, sel, depth, color, boxes)
+            finger = self._draw_finger(finger_pose, sel, color)
         frames = []
         for i in sel:
             cam = self.cameras[i]
             idx = index.get(cam.camera_id, 0) if isinstance(index, dict) else int(index)
-            d16 = self._finish_depth(i, depth[i], boxes[i])
+            d16 = self._finish_depth(i, finger.get(i))
             frames.append(
                 CameraFrame(
                     camera_id=cam.camera_id,
@@ -574,8 +598,12 @@ class SimCameras:
             self._finger_scene = scene
         return self._finger_scene
 
-    def _draw_finger(self, pose: Pose, sel, depth, color, boxes) -> None:
-        """Cast the finger for the pixels near its projection (both cameras in one call); nearest wins."""
+    def _draw_finger(self, pose: Pose, sel, color) -> dict[int, tuple]:
+        """Cast the finger for the pixels near its projection (both cameras in one call); nearest wins.
+
+        Paints ``color`` and returns, per camera, the finger's image rectangle and the pixels (flat
+        indices) where it is nearer than the layer, with their depths.
+        """
         import open3d as o3d
 
         w, x, y, z = pose.quat_wxyz
@@ -589,16 +617,18 @@ class SimCameras:
         a = pose.position
         b = a + self.finger.length * R[:, 2]
         rho = self.finger.radius
-        box = np.concatenate([a + self._finger_corners, b + self._finger_corners])
+        corners = np.concatenate([a + self._finger_corners, b + self._finger_corners])
+        out: dict[int, tuple] = {}
         pix = {}
         for i in sel:
             cr = self._rays[i]
-            boxes[i].append(cr.box(box))
-            p = cr.near_segment(boxes[i][-1], a, b, rho)
+            box = cr.box(corners)
+            out[i] = (box, None, None)
+            p = cr.near_segment(box, a, b, rho)
             if len(p):
                 pix[i] = p
         if not pix:
-            return
+            return out
         rays = np.empty((sum(len(p) for p in pix.values()), 6), dtype=np.float32)
         off = 0
         for i, p in pix.items():
@@ -613,38 +643,40 @@ class SimCameras:
             k = len(p)
             tt, nn = th[off : off + k], nr[off : off + k]
             off += k
-            closer = tt < depth[i][p]  # a miss is inf: never closer
+            closer = tt < self._layers[i].depth[p]  # a miss is inf: never closer
             q = p[closer]
-            depth[i][q] = tt[closer]
+            out[i] = (out[i][0], q, tt[closer])
             _paint(color[i], q, _LUTS["finger"], _shade(nn[closer] @ R.T, None))
+        return out
 
     @staticmethod
-    def _layer_fields(cr, z, box):
-        """Validity, noise sigma and dropout odds of the background with the clay's rectangle ``box``
-        recomputed from depth ``z`` (dropout at depth edges also in the ring of pixels around it)."""
+    def _layer_fields(cr: _CameraRays, L: _Layer, box) -> tuple[int, int, int, int] | None:
+        """Validity, noise sigma and dropout odds of the layer recomputed in the clay's rectangle
+        ``box`` (dropout at depth edges also in the ring of pixels around it). Returns the window
+        of pixels it changed (the box grown by that ring)."""
         cam = cr.cam
         H, W = cam.height, cam.width
         nz = cam.noise
-        valid, sigma, dropp = cr.bg_valid.copy(), cr.bg_sigma.copy(), cr.bg_dropp.copy()
         v0, v1, u0, u1 = box
         if v1 <= v0 or u1 <= u0:
-            return valid, sigma, dropp
-        img = z.reshape(H, W)
-        vimg = valid.reshape(H, W)
+            return None
+        img = L.depth.reshape(H, W)
+        vimg = L.valid.reshape(H, W)
         sub = img[v0:v1, u0:u1]
         ok = np.isfinite(sub) & (sub >= cam.min_range) & (sub <= cam.max_range)
         vimg[v0:v1, u0:u1] = ok
-        sigma.reshape(H, W)[v0:v1, u0:u1] = nz.sigma(np.where(ok, sub, 0.0))
+        L.sigma.reshape(H, W)[v0:v1, u0:u1] = nz.sigma(np.where(ok, sub, 0.0))
         a0, a1, b0, b1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
         e = _edges(np.where(vimg[a0:a1, b0:b1], img[a0:a1, b0:b1], 0.0), nz.edge_jump_m)
-        dropp.reshape(H, W)[a0:a1, b0:b1] = _dropout_odds(e, nz)
-        return valid, sigma, dropp
+        L.dropp.reshape(H, W)[a0:a1, b0:b1] = _dropout_odds(e, nz)
+        return a0, a1, b0, b1
 
-    def _finish_depth(self, i: int, z: np.ndarray, boxes: list[tuple[int, int, int, int]]) -> np.ndarray:
+    def _finish_depth(self, i: int, finger: tuple | None) -> np.ndarray:
         """Noise, dropout, range limits and quantisation to uint16 units of ``depth_scale``.
 
-        The whole image takes validity, sigma and dropout odds from the cached background + clay
-        layer; only the finger's rectangles are recomputed and patched in.
+        The whole image takes depth, validity, sigma and dropout odds from the cached background +
+        clay layer; only the finger's rectangle (``finger`` = (box, pixels, depths)) is recomputed
+        and patched in.
         """
         cr = self._rays[i]
         cam = cr.cam
@@ -652,7 +684,6 @@ class SimCameras:
         n = H * W
         nz = cam.noise
         L = self._layers[i]
-        valid0, sigma0, dropp0 = L.valid, L.sigma, L.dropp
         q = np.empty(n, dtype=np.float32)
         noise = u = None
         if nz.enabled:
@@ -660,15 +691,15 @@ class SimCameras:
             off_u = int(self._rng.integers(0, len(self._bank_u) - n))
             noise = self._bank_n[off_n : off_n + n]
             u = self._bank_u[off_u : off_u + n]
-            np.multiply(sigma0, noise, out=q)
-            q += z
-            keep = u >= dropp0
-            keep &= valid0
+            np.multiply(L.sigma, noise, out=q)
+            q += L.depth
+            keep = u >= L.dropp
+            keep &= L.valid
         else:
-            q[:] = z
-            keep = valid0.copy()
-        for box in boxes:
-            self._patch_box(i, z, box, q.reshape(H, W), keep.reshape(H, W), noise, u)
+            q[:] = L.depth
+            keep = L.valid.copy()
+        if finger is not None:
+            self._patch_finger(i, finger, q.reshape(H, W), keep.reshape(H, W), noise, u)
         q *= 1.0 / cam.depth_scale
         q += 0.5
         np.clip(q, 1, 65535, out=q)
@@ -676,10 +707,10 @@ class SimCameras:
         out *= keep  # no return: 0
         return out.reshape(H, W)
 
-    def _patch_box(self, i, z, box, q, keep, noise, u) -> None:
-        """Depth and keep mask inside one finger rectangle (grown by a pixel for the edges around
+    def _patch_finger(self, i, finger, q, keep, noise, u) -> None:
+        """Depth and keep mask inside the finger's rectangle (grown by a pixel for the edges around
         it), from validity, sigma and depth edges recomputed there. ``q``, ``keep``: (H, W) views."""
-        v0, v1, u0, u1 = box
+        (v0, v1, u0, u1), px, t = finger
         if v1 <= v0 or u1 <= u0:
             return
         cr = self._rays[i]
@@ -687,19 +718,20 @@ class SimCameras:
         H, W = cam.height, cam.width
         nz = cam.noise
         L = self._layers[i]
-        valid0, sigma0 = L.valid, L.sigma
         a0, a1, b0, b1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
-        zi = z.reshape(H, W)[a0:a1, b0:b1]
+        zi = L.depth.reshape(H, W)[a0:a1, b0:b1].copy()
+        if px is not None and len(px):  # the finger's pixels all lie inside its rectangle
+            zi[px // W - a0, px % W - b0] = t
         iv0, iv1, iu0, iu1 = v0 - a0, v1 - a0, u0 - b0, u1 - b0  # the box inside the grown window
         sub = zi[iv0:iv1, iu0:iu1]
         ok = np.isfinite(sub) & (sub >= cam.min_range) & (sub <= cam.max_range)
-        valid = valid0.reshape(H, W)[a0:a1, b0:b1].copy()
+        valid = L.valid.reshape(H, W)[a0:a1, b0:b1].copy()
         valid[iv0:iv1, iu0:iu1] = ok
         if not nz.enabled:
             q[a0:a1, b0:b1] = zi
             keep[a0:a1, b0:b1] = valid
             return
-        sigma = sigma0.reshape(H, W)[a0:a1, b0:b1].copy()
+        sigma = L.sigma.reshape(H, W)[a0:a1, b0:b1].copy()
         sigma[iv0:iv1, iu0:iu1] = nz.sigma(np.where(ok, sub, 0.0))
         edge = _edges(np.where(valid, zi, 0.0), nz.edge_jump_m)
         ni = noise.reshape(H, W)[a0:a1, b0:b1]
