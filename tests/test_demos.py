@@ -83,3 +83,19 @@ def test_expert_runs_through_the_session_and_its_safety_layer():
     assert all(not safety.violations(c.pose) for c in cmds)
     steps = np.linalg.norm(np.diff([c.pose.position for c in cmds], axis=0), axis=1)
     assert steps.max() <= safety.config.max_step + 1e-9
+
+
+@pytest.mark.slow
+def test_tall_expert_reaches_the_goal_on_the_simulated_cell():
+    """The tall bowl's lift (pairs sized from the previous pair's measured lift) lands within tolerance,
+    from the perceived cloud only; ground truth is read here for the check, never by the expert."""
+    from ropotter_core.session import Session, SessionConfig
+
+    ex = BowlExpert(ExpertConfig(task="tall", mass_kg=0.30), seed=5)
+    s = Session(SessionConfig(task="tall", mass_kg=0.30, seed=5, estimator=False), input_source=ex)
+    s.run(until=lambda _: ex.done, max_seconds=120)
+    rep = ex.report()
+    od, h = s.ground_truth()
+    assert ex.done and not rep.missed and "slumped" not in rep.phases
+    assert abs(od - 0.07) < 0.003 and abs(h - 0.07) < 0.003
+    assert len(ex.pass_log) >= 3  # it measured before every pass

@@ -26,14 +26,26 @@ import numpy as np
 from ropotter_core.session import BOWL_GOALS, ClayMeasure, measure_observation
 from ropotter_core.types import FingerGeometry, Observation, Pose, PoseTarget
 
-# per task: minimum wall (m), floor planning wall (m), inside-pass step scale
-_TASK_PARAMS = {"wide": (0.0045, 0.00325), "tall": (0.0055, 0.0085)}
+# per task: thinnest wall the inside passes leave (m), wall used to plan the floor (m)
+_TASK_PARAMS = {"wide": (0.0045, 0.00325), "tall": (0.0035, 0.0085)}
 # opening radius correction per kg of clay away from the reference mass (m / kg), fitted on the cell
 _OPEN_MASS_SLOPE = {"wide": 0.054, "tall": 0.0}
 _OPEN_MASS_REF = {"wide": 0.324, "tall": 0.30}
 # how much of the style's opening shortfall a task uses: a tall bowl's thick floor leaves a small opening
 # (measured on the cell: a tall bowl opened short of its planned inner wall needs many more passes)
 _OPEN_BACK_SCALE = {"wide": 1.0, "tall": 0.0}
+# measured on the cell (20 tall bowls): once the wall stands at the goal radius, a pair of passes
+# (inside, then outside at the goal radius, both down the whole wall) lifts the rim by about 0.9x what
+# the previous pair did, almost whatever the inside step (the outside pass pushes clay back inward,
+# and the next inside pass lifts it); working only the top fraction f of the wall lifts about
+# (_DEPTH_BASE + (1 - _DEPTH_BASE) f) of that
+_PAIR_ECHO = 0.9
+_DEPTH_BASE = 0.35
+
+
+def _depth_share(frac: float) -> float:
+    """Share of a full-depth pair's lift that a pair over the top ``frac`` of the wall gives."""
+    return _DEPTH_BASE + (1.0 - _DEPTH_BASE) * frac
 
 
 @dataclass(frozen=True)
@@ -148,6 +160,7 @@ class BowlExpert:
         self._latest_obs_t = -np.inf
         self._now = 0.0
         self.measures: list[ClayMeasure] = []
+        self.pass_log: list[ClayMeasure] = []  # the measure each pass was planned from (for reports)
         self.passes = 0
         self.phases: list[str] = []
         self.done = False
@@ -253,9 +266,27 @@ class BowlExpert:
         yield _Move(ri, m.height + rho + cfg.clearance, st.speed)
         yield _Observe()
         m = self._latest
+        if cfg.task == "tall":
+            yield from self._lift_to_height(m, ri, zf)
+        else:
+            yield from self._lift_by_steps(m, ri, zf)
+        self.phases.append("finish")
+        yield _Move(self._p_r(), (self._latest.height if self._latest else 0.08) + rho + 0.02, st.speed)
+        yield _Move(0.0, 0.13, st.speed)
+        yield _Observe()
+        self.final = self._latest
+
+    def _lift_by_steps(self, m: ClayMeasure, ri: float, zf: float) -> Generator[object, None, None]:
+        """Wide bowl: inside and outside passes by the style's steps until the measures reach the goal."""
+        cfg, st = self.config, self.style
+        rho = cfg.finger.radius
+        od, H = BOWL_GOALS[cfg.task]
+        R = od / 2
+        w_min = _TASK_PARAMS[cfg.task][0]
         for _ in range(cfg.max_passes):
             yield _Observe()
             prev, m = m, self._latest
+            self.pass_log.append(m)
             if m.outer_diameter < prev.outer_diameter - 0.008 or m.height < prev.height - 0.008:
                 self.phases.append("slumped")  # the wall folded: a potter would start over
                 break
@@ -289,11 +320,77 @@ class BowlExpert:
                 yield _Pause(st.pause_s * 0.5)
                 yield _Move(ro, rho + 0.0025, st.speed)
                 yield _Move(ro, zc, st.speed)
-        self.phases.append("finish")
-        yield _Move(self._p_r(), (self._latest.height if self._latest else 0.08) + rho + 0.02, st.speed)
-        yield _Move(0.0, 0.13, st.speed)
-        yield _Observe()
-        self.final = self._latest
+
+    def _lift_to_height(self, m: ClayMeasure, ri: float, zf: float) -> Generator[object, None, None]:
+        """Tall bowl: draw the wall in to the goal diameter first, then lift it in pairs of passes
+        whose depth is sized from the previous pair's measured lift, approaching the height from below.
+
+        Why not "stop when the next pass would overshoot by more than we are short" (session 1, 22/40):
+        a thin tall wall lifts more with every pass, so the last pass overshot by 3-7 mm. Measured on the
+        cell, once the wall stands at the goal radius a pair (inside, then outside at the goal radius)
+        lifts about 0.9x what the previous pair did almost whatever its inside step -- the outside pass
+        pushes clay back inward and the next inside pass lifts it -- while a pair over only the top
+        fraction f of the wall lifts (_DEPTH_BASE + (1 - _DEPTH_BASE) f) of that. So each pair is made
+        as deep as the remaining height asks for; the echo factor is re-learned from every pair.
+        """
+        cfg, st = self.config, self.style
+        rho = cfg.finger.radius
+        od, H = BOWL_GOALS[cfg.task]
+        R = od / 2
+        ri_max = R - _TASK_PARAMS[cfg.task][0] - rho
+        c = _PAIR_ECHO  # a full pair lifts about this times what the previous full-depth pair did
+        r_full = None  # the previous pair's rise, scaled to a full-depth pair (m)
+        last = None  # (height, depth fraction) of the pair just made
+        idle = 0
+        for _ in range(cfg.max_passes):
+            yield _Observe()
+            prev, m = m, self._latest
+            self.pass_log.append(m)
+            if m.outer_diameter < prev.outer_diameter - 0.008 or m.height < prev.height - 0.008:
+                self.phases.append("slumped")  # the wall folded: a potter would start over
+                break
+            d_od, d_h = m.outer_diameter / 2 - R, m.height - H
+            if last is not None:
+                full = max(m.height - last[0], 0.0) / _depth_share(last[1])
+                if r_full is not None and r_full > 0.002:
+                    c = float(np.clip(0.5 * c + 0.5 * full / r_full, 0.5, 1.2))
+                r_full = full
+            last = None
+            if (abs(d_od) < cfg.tol_od and abs(d_h) < cfg.tol_h) or d_h > cfg.tol_h:
+                break  # on goal, or too tall: nothing lowers a rim
+            zc = m.height + rho + cfg.clearance
+            frac, pair = 1.0, False
+            if d_od < cfg.tol_od and d_h < -cfg.tol_h:
+                gap = -d_h
+                pair = True
+                if r_full is not None:
+                    pred = c * r_full
+                    if gap < pred:  # a full pair would overshoot: work only the top of the wall
+                        frac = (gap / pred - _DEPTH_BASE) / (1.0 - _DEPTH_BASE)
+                        if frac < 0.1:
+                            pair = gap > 0.5 * _depth_share(0.1) * pred  # the least pair lands closer?
+                        frac = float(np.clip(frac, 0.1, 1.0))
+            if not pair and d_od <= cfg.tol_od:
+                idle += 1
+                if idle >= 2:
+                    break  # nothing left that a pass would bring closer
+                continue
+            self.passes += 1
+            if pair:
+                self.phases.append("inside" if frac >= 1.0 else "inside-top")
+                ri = min(ri + frac * st.step * float(self.rng.uniform(0.8, 1.2)), ri_max)
+                last = (m.height, frac)
+                yield _Move(ri, zc, st.speed)
+                yield _Pause(st.pause_s * 0.5)
+                yield _Move(ri, m.height - frac * (m.height - zf), st.speed)
+                yield _Move(ri, zc, st.speed)
+            self.phases.append("outside")
+            ro = max(R, m.outer_diameter / 2 - st.draw_in) + rho
+            yield _Move(ro, zc, st.speed)
+            yield _Pause(st.pause_s * 0.5)
+            # a little deeper than the inside pass: what it bulged out below its reach is drawn back too
+            yield _Move(ro, m.height - min(frac + 0.3, 1.0) * (m.height - rho - 0.0025), st.speed)
+            yield _Move(ro, zc, st.speed)
 
     def _p_r(self) -> float:
         return float(np.hypot(*self._p[:2])) if self._p is not None else 0.0
