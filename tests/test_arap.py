@@ -170,3 +170,26 @@ def test_line_search_inverts_no_triangle_the_plain_step_would(m0):
     assert np.all(np.diff(safe.energies) <= 1e-12 * safe.energies[0])
     assert safe.energy < safe.energies[0]
     assert np.allclose(safe.vertices[fixed], pos)
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.1])
+def test_cell_scales_make_a_scaled_copy_the_rest_shape(m0, lam):
+    """With every cell's rest shape scaled by s, constraints on a scaled, rotated copy give exactly that
+    copy (energy ~0), and a non-uniform scale still never raises the energy across iterations."""
+    V = m0.vertices
+    arap = SmoothedArap2D(V, m0.faces, lam=lam)
+    s, R, t = 0.6, rot(0.3), np.array([0.01, 0.002])
+    target = s * V @ R.T + t
+    fixed = np.unique(np.concatenate([m0.bottom, m0.boundary[::9]]))
+    none = np.zeros(0, np.int64)
+    sol = arap.solve_sliding(fixed, target[fixed], none, np.zeros((0, 2)), np.zeros(0), scale=np.full(len(V), s),
+                             max_iter=300, tol=1e-13)
+    assert np.abs(sol.vertices - target).max() < 1e-7 and sol.energy < 1e-12
+    unscaled = arap.solve_sliding(fixed, target[fixed], none, np.zeros((0, 2)), np.zeros(0), max_iter=300, tol=1e-13)
+    assert unscaled.energy > 1e3 * max(sol.energy, 1e-16)
+    radial = np.sqrt(0.02 / np.maximum(np.abs(V[:, 0]), 0.01))
+    pushed, pos = push_top(m0)
+    bumpy = arap.solve_sliding(pushed, pos, none, np.zeros((0, 2)), np.zeros(0), scale=radial, max_iter=30, tol=0.0)
+    assert np.all(np.diff(bumpy.energies) <= 1e-12 * bumpy.energies[0])
+    with pytest.raises(ValueError, match="scale"):
+        arap.solve_sliding(fixed, target[fixed], none, np.zeros((0, 2)), np.zeros(0), scale=np.zeros(len(V)))

@@ -20,8 +20,8 @@ def short_cell_session(seconds: float = 2.5, seed: int = 0) -> str:
     from ropotter_core.cell.clay import ClayConfig
     from ropotter_core.cell.scripts import bowl_trajectory
     from ropotter_core.estimator.estimator import MeshEstimator
-    from ropotter_core.perception.cross_section import slab_points
     from ropotter_core.perception.pipeline import Perception, PerceptionConfig
+    from ropotter_core.session import section_points
 
     dt = 0.04
     clay = ClayConfig(mass_kg=0.3)
@@ -35,7 +35,7 @@ def short_cell_session(seconds: float = 2.5, seed: int = 0) -> str:
         for f in cell.step(dt, None).frames:
             o = perc.process(f, None).observation
             if o is not None and first is None:
-                first = slab_points(o.points)[0]
+                first = section_points(o)
         if first is not None:
             break
     assert first is not None, "no merged revolution with the finger parked"
@@ -48,7 +48,7 @@ def short_cell_session(seconds: float = 2.5, seed: int = 0) -> str:
         for f in tick.frames:
             o = perc.process(f, pose).observation
             if o is not None:
-                obs = slab_points(o.points)[0]
+                obs = section_points(o)
                 h.update(obs.tobytes())
         e = est.step(obs, pose, tick.t)
         h.update(e.vertices.tobytes())

@@ -259,9 +259,13 @@ class SmoothedArap2D:
                 u[idx[ok]] = g[ok] / a[ok]
         return u
 
-    def _energy_fast(self, dz: np.ndarray, c: np.ndarray, u: np.ndarray) -> float:
-        """Eq. 2 expanded: sum 2 c (|dz|^2 + |e0|^2) - 2 Re(u^H c) + 2 sum s - Re(u^H S u)."""
-        e = self._K0 + 2.0 * float(self.weights @ (dz.real**2 + dz.imag**2)) - 2.0 * float(np.vdot(u, c).real)
+    def _energy_fast(self, dz: np.ndarray, c: np.ndarray, u: np.ndarray, scale: np.ndarray | None = None,
+                     K0: float | None = None) -> float:
+        """Eq. 2 expanded: sum 2 c (|dz|^2 + |e0|^2) - 2 Re(u^H c) + 2 sum s - Re(u^H S u); with cell
+        scales s_k the rest edges of cell k are s_k e0 (``K0`` then sum c |e0|^2 (s_i^2 + s_j^2))."""
+        a = u if scale is None else scale * u
+        e = (self._K0 if K0 is None else K0) + 2.0 * float(self.weights @ (dz.real**2 + dz.imag**2)) \
+            - 2.0 * float(np.vdot(a, c).real)
         if self.lam > 0.0:
             e += self._S2 - float(np.vdot(u, self._S_fast @ u).real)
         return max(e, 0.0)
@@ -367,6 +371,7 @@ class SmoothedArap2D:
         tol: float = 1e-5,
         sweeps: int = 1,
         no_flip: bool = False,
+        scale: np.ndarray | None = None,
     ) -> ArapSolution:
         """``solve`` plus sliding constraints: vertex k of ``slide_idx`` is held on the line
         n_k . x = d_k by the penalty ``weight_k * (n_k . x_k - d_k)^2`` (``weight`` a scalar or one per
@@ -382,6 +387,11 @@ class SmoothedArap2D:
         positions is halved (up to 8 times, then not taken) until no triangle that was positively
         oriented before it inverts. The global objective is a convex quadratic in the positions, so a
         shortened step towards its minimiser still lowers it and the energy stays non-increasing.
+
+        ``scale`` (n,) > 0: cell k's rest shape is M0's scaled by s_k (its spokes s_k (X_k - X_j)), so a
+        cell may grow or shrink by a prescribed factor and stay otherwise rigid; the local step is
+        unchanged in form (u_k = normalise(s_k c_k + sum_l s_kl u_l)), the global right-hand side takes
+        s_k u_k for u_k. The estimator uses it for clay's volume (``MeshEstimatorConfig.volume_scale``).
         """
         idx, pos = self._check_fixed(fixed_idx, fixed_pos)
         sidx = np.asarray(slide_idx, dtype=np.int64).ravel()
@@ -443,15 +453,30 @@ class SmoothedArap2D:
         i, j, A_abs, we0c = self._i, self._j, self._A_abs, self._we0c
         dz = z[i] - z[j]
         cc = A_abs @ (dz * we0c)
-        u = self._local(cc, u, sweeps)
-        energies = [self._energy_fast(dz, cc, u) + penalty(z)]
+        K0 = None
+        if scale is not None:
+            scale = np.asarray(scale, dtype=float).ravel()
+            if scale.shape != (self.n,) or not (np.all(np.isfinite(scale)) and np.all(scale > 0)):
+                raise ValueError(f"scale must be {self.n} positive finite cell scales, got shape {scale.shape}")
+            e02 = self.weights * (self._e0.real**2 + self._e0.imag**2)
+            K0 = float(e02 @ (scale[i] ** 2 + scale[j] ** 2))
+
+        def local(cc: np.ndarray, u: np.ndarray | None) -> np.ndarray:
+            return self._local(cc if scale is None else scale * cc, u, sweeps)
+
+        def objective(dz: np.ndarray, cc: np.ndarray, u: np.ndarray, zz: np.ndarray) -> float:
+            return self._energy_fast(dz, cc, u, scale, K0) + penalty(zz)
+
+        u = local(cc, u)
+        energies = [objective(dz, cc, u, z)]
         converged = False
         it = 0
         rhs = np.empty(2 * nf)
         F = self.faces
         while not converged and it < max_iter:
             it += 1
-            b = u[free] * M1f + (self._M_fast @ u)[free] - Lzc
+            a = u if scale is None else scale * u
+            b = a[free] * M1f + (self._M_fast @ a)[free] - Lzc
             rhs[0::2] = b.real
             rhs[1::2] = b.imag
             X = cho_solve_banded((chol, True), rhs + pen, check_finite=False)
@@ -472,8 +497,8 @@ class SmoothedArap2D:
                 z[free] = znew
             dz = z[i] - z[j]
             cc = A_abs @ (dz * we0c)
-            u = self._local(cc, u, sweeps)
-            e = self._energy_fast(dz, cc, u) + penalty(z)
+            u = local(cc, u)
+            e = objective(dz, cc, u, z)
             prev = energies[-1]
             energies.append(e)
             converged = (tol > 0 and prev - e <= tol * prev) or e <= 1e-14 * energies[0]

@@ -27,8 +27,10 @@ surface that is neither seen nor touched now, held softly where it was last seen
 (``memory_weight``, two crossing sliding lines; ``soft_anchors=False`` keeps anchors hard, the
 earlier behaviour). Hard anchors forced inversions as the lump's section shrank into a bowl; soft ones
 let ARAP trade a little memory for a valid mesh. ARAP places everything else (the interior) as
-rigidly as possible with respect to M0, with a line search in its global step that never inverts a
-triangle that is valid before the step (``no_flip``). After the solve, free vertices that ARAP moved
+rigidly as possible with respect to M0, each cell scaled by sqrt(r0 / r) for the radii its clay moved
+from and to, so that the clay keeps its volume rather than its section area (``volume_scale``), with
+a line search in its global step that never inverts a triangle that is valid before the step
+(``no_flip``). After the solve, free vertices that ARAP moved
 into the finger are pushed out and the solve repeats (``contact_passes``). Finally the vertices that
 see the observation this step are projected exactly onto it (``project_fit``): the sliding penalty
 leaves them a little off, and the w/o-ARAP ablation puts its fitted vertices exactly there too, so
@@ -88,13 +90,26 @@ class MeshEstimatorConfig:
     soft_anchors: bool = True  # a vertex pushed at an earlier step is held softly (memory lines), not hard
     no_flip: bool = True  # backtracking line search in ARAP's global step: no new inverted triangle
     project_fit: bool = True  # after ARAP, seen vertices projected exactly onto the observed surface
+    # Clay keeps its volume, not its section area: by Pappus a section cell of area A at radius r holds
+    # 2 pi r A of clay, so clay the finger moves out from r0 to r needs only r0 / r of its M0 area. ARAP
+    # against M0 resists that (the wide bowl's section is about half the lump's) and folds; with
+    # ``volume_scale`` each cell's rest shape is M0's scaled by sqrt(r0 / r) (radii below
+    # ``volume_r_min`` count as it: the ratio means nothing at the axis), from the positions at the
+    # start of each solve. Both 60 s cell bowls (`eval mesh`, dense sections), proposed cs/fp/gt mm:
+    # 1.124/0.943/1.352 without, 1.086/0.915/1.313 with (r_min 5 mm: 1.091/0.906/1.351). Tried in the
+    # same study and not kept: pushed vertices sliding on the finger's tangent from the pre-push state
+    # (1.097/0.995/1.321; the no-flip line search refuses most of the push, the second pass then
+    # pushes hard), memory released on folded triangles (gt 2.03), a per-vertex line search (wide
+    # 30 s cs 1.29 vs 1.19), only surface vertices in the first push (inversions 305 vs 319, cs equal).
+    volume_scale: bool = True
+    volume_r_min: float = 0.01
     wheel_z: float = 0.0
     min_points: int = 8  # fewest section points M0 may be built from
     min_fit_points: int = 3  # fewer observed points than this: no fit this step (flagged)
     trace_samples: int = 9
 
     def __post_init__(self) -> None:
-        for name in ("spacing", "fit_max_dist", "fit_cover_dist", "fit_reach", "fit_weight", "tol"):
+        for name in ("spacing", "fit_max_dist", "fit_cover_dist", "fit_reach", "fit_weight", "tol", "volume_r_min"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be positive, got {v}")
@@ -271,9 +286,13 @@ class MeshEstimator:
                 sn = np.vstack([fit.slide_normal[k], ex, ez])
                 sd = np.concatenate([fit.slide_offset[k], mem_pos[ri, 0], mem_pos[ri, 1]])
                 w = np.concatenate([np.full(int(k.sum()), c.fit_weight), np.full(2 * len(ri), c.memory_weight)])
+                scale = None
+                if c.volume_scale:
+                    rm = c.volume_r_min
+                    scale = np.sqrt(np.maximum(np.abs(self.m0.vertices[:, 0]), rm) / np.maximum(np.abs(x[:, 0]), rm))
                 sol = self.arap.solve_sliding(
                     idx, x[idx], si, sn, sd, weight=w, init=x, init_angles=angles, max_iter=c.max_iter, tol=c.tol,
-                    no_flip=c.no_flip,
+                    no_flip=c.no_flip, scale=scale,
                 )
                 x, angles = sol.vertices, sol.angles
                 energy, iters = sol.energy, iters + sol.iterations

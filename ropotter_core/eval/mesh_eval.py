@@ -15,7 +15,8 @@ and ``gt_mm`` (which the paper could not measure) = BCD(the prediction's boundar
 
 Sources. ``source = "cell"`` (the default) runs the simulated cell: its two ray-cast RGB-D cameras
 see the clay with real occlusion by the finger and by the bowl's own walls, perception merges a
-revolution, and the estimator gets the RoPotter-2D slab of each merged cloud. ``"ground_truth"`` is a
+revolution, and the estimator gets each merged observation's section (``session.section_points``: the
+masked dense cross-section, what ``session.MeshTracker`` feeds it in demonstrations and the console). ``"ground_truth"`` is a
 fast stand-in for studies and tests: the clay model's true cross-section through a line-of-sight test
 in the section plane:
 a point is seen when the straight line to one of two cameras (above the wheel, and level with the
@@ -177,6 +178,36 @@ def resample_polyline(poly: np.ndarray, spacing: float) -> np.ndarray:
     return poly[i] + f[:, None] * seg[i]
 
 
+def default_variants() -> dict:
+    """The three mesh rows of Table I: row name -> MeshEstimatorConfig."""
+    from ropotter_core.estimator.estimator import MeshEstimatorConfig
+
+    return {
+        "Mesh w/o Contact": MeshEstimatorConfig(use_contact=False),
+        "Mesh w/o ARAP": MeshEstimatorConfig(use_arap=False),
+        "Mesh [Proposed]": MeshEstimatorConfig(),
+    }
+
+
+def table_rows(ests: dict, final_cs: np.ndarray, full: np.ndarray, truth: np.ndarray, revolve_n: int) -> dict:
+    """Table I's rows for one session: the observed reference and each estimator's final mesh.
+
+    ``final_cs``: the final unoccluded observed cross-section (N,2); ``full``: the final unoccluded
+    observed cloud (M,3); ``truth``: the simulator's section outline, resampled (K,2).
+    """
+    out = {ROWS[0]: {"cs_mm": ucd_mm(final_cs, final_cs), "fp_mm": ucd_mm(full, revolve(final_cs, revolve_n)),
+                     "gt_mm": bcd_mm(final_cs, truth)}}
+    for name, est in ests.items():
+        e = est.estimate
+        out[name] = {
+            "cs_mm": ucd_mm(final_cs, e.vertices),
+            "fp_mm": ucd_mm(full, revolve(e.vertices, revolve_n)),
+            "gt_mm": bcd_mm(resample_polyline(e.boundary_polyline, 0.0005), truth),
+            "inverted": int(e.inverted),
+        }
+    return out
+
+
 def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None, variants: dict | None = None) -> dict:
     """One scripted bowl session; returns {row: {cs_mm, fp_mm, gt_mm}} plus session facts.
 
@@ -185,7 +216,7 @@ def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None, v
     from ropotter_core.cell.clay import ClayConfig, ClayModel
     from ropotter_core.cell.scripts import bowl_trajectory
     from ropotter_core.estimator.contact import finger_trace
-    from ropotter_core.estimator.estimator import MeshEstimator, MeshEstimatorConfig
+    from ropotter_core.estimator.estimator import MeshEstimator
     from ropotter_core.types import FingerGeometry
 
     finger = FingerGeometry()
@@ -205,11 +236,7 @@ def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None, v
         return pts[visible(pts, _outline(st), cams, blockers)]
 
     first = observe(None)
-    variants = variants or {
-        "Mesh w/o Contact": MeshEstimatorConfig(use_contact=False),
-        "Mesh w/o ARAP": MeshEstimatorConfig(use_arap=False),
-        "Mesh [Proposed]": MeshEstimatorConfig(),
-    }
+    variants = variants or default_variants()
     robot = _Robot(finger, traj, cfg.dt)
     ests = {k: MeshEstimator(first, finger, c, t=0.0, kinematics=robot.kin) for k, c in variants.items()}
     n_ticks = int(round(cfg.duration / cfg.dt))
@@ -236,16 +263,7 @@ def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None, v
     full = full[visible(np.column_stack([r, full[:, 2]]), _outline(st), cams)]
     truth = resample_polyline(_outline(st), 0.0005)
 
-    out = {ROWS[0]: {"cs_mm": ucd_mm(final_cs, final_cs), "fp_mm": ucd_mm(full, revolve(final_cs, cfg.revolve_n)),
-                     "gt_mm": bcd_mm(final_cs, truth)}}
-    for name, est in ests.items():
-        e = est.estimate
-        out[name] = {
-            "cs_mm": ucd_mm(final_cs, e.vertices),
-            "fp_mm": ucd_mm(full, revolve(e.vertices, cfg.revolve_n)),
-            "gt_mm": bcd_mm(resample_polyline(e.boundary_polyline, 0.0005), truth),
-            "inverted": int(e.inverted),
-        }
+    out = table_rows(ests, final_cs, full, truth, cfg.revolve_n)
     facts = {
         "task": task, "mass_kg": mass_kg, "observations": n_obs, "failed_steps": failed,
         "mean_visible_fraction": float(np.mean(coverage)) if coverage else 1.0,
@@ -256,7 +274,7 @@ def run_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None, v
 
 
 def run_cell_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=None, variants: dict | None = None) -> dict:
-    """One scripted bowl session in the simulated cell: ray-cast cameras, perception, RoPotter-2D slab.
+    """One scripted bowl session in the simulated cell: ray-cast cameras, perception, dense cross-section.
 
     Observations are what perception merges over each wheel revolution (finger removed, walls and
     finger occluding for real); the first one (finger parked) builds M0; the final unoccluded cloud
@@ -265,9 +283,9 @@ def run_cell_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=No
     from ropotter_core.cell.cell import Cell, CellConfig
     from ropotter_core.cell.clay import ClayConfig
     from ropotter_core.cell.scripts import bowl_trajectory
-    from ropotter_core.estimator.estimator import MeshEstimator, MeshEstimatorConfig
-    from ropotter_core.perception.cross_section import slab_points
+    from ropotter_core.estimator.estimator import MeshEstimator
     from ropotter_core.perception.pipeline import Perception, PerceptionConfig
+    from ropotter_core.session import section_points
 
     clay_cfg = ClayConfig(mass_kg=mass_kg)
     cell = Cell(CellConfig(clay=clay_cfg, seed=cfg.seed))
@@ -275,24 +293,19 @@ def run_cell_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=No
     perc = Perception(PerceptionConfig(finger=finger))
     traj = bowl_trajectory(task, clay_cfg, finger, duration=cfg.duration)
 
-    def revolution(pose) -> np.ndarray | None:
-        """Run the parked / still finger until perception emits a merged cloud."""
+    def revolution(pose):
+        """Run the parked / still finger until perception emits a merged observation."""
         for _ in range(int(3.0 / cfg.dt)):
             tick = cell.step(cfg.dt, pose)
             for f in tick.frames:
                 o = perc.process(f, tick.finger_pose).observation
                 if o is not None:
-                    return o.points
+                    return o
         raise RuntimeError("perception produced no observation in 3 s")
 
     cell.park_finger()
-    first_cloud = revolution(None)
-    first = slab_points(first_cloud)[0]
-    variants = variants or {
-        "Mesh w/o Contact": MeshEstimatorConfig(use_contact=False),
-        "Mesh w/o ARAP": MeshEstimatorConfig(use_arap=False),
-        "Mesh [Proposed]": MeshEstimatorConfig(),
-    }
+    first = section_points(revolution(None))
+    variants = variants or default_variants()
     robot = _Robot(finger, traj, cfg.dt)
     ests = {k: MeshEstimator(first, finger, c, t=cell.t, kinematics=robot.kin) for k, c in variants.items()}
     t_start = cell.t
@@ -305,7 +318,7 @@ def run_cell_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=No
         for f in tick.frames:
             o = perc.process(f, pose).observation
             if o is not None:
-                obs = slab_points(o.points)[0]
+                obs = section_points(o)
                 n_obs += 1
                 sizes.append(len(obs))
         for est in ests.values():
@@ -314,20 +327,11 @@ def run_cell_session(task: str, mass_kg: float, cfg: MeshEvalConfig, progress=No
             progress.update(1)
     cell.park_finger()
     revolution(None)  # the buffer may hold frames with the finger: start a clean revolution
-    full = revolution(None)
-    final_cs = slab_points(full)[0]
+    final = revolution(None)
+    full, final_cs = final.points, section_points(final)
     st = cell.clay_state()
     truth = resample_polyline(_outline(st), 0.0005)
-    out = {ROWS[0]: {"cs_mm": ucd_mm(final_cs, final_cs), "fp_mm": ucd_mm(full, revolve(final_cs, cfg.revolve_n)),
-                     "gt_mm": bcd_mm(final_cs, truth)}}
-    for name, est in ests.items():
-        e = est.estimate
-        out[name] = {
-            "cs_mm": ucd_mm(final_cs, e.vertices),
-            "fp_mm": ucd_mm(full, revolve(e.vertices, cfg.revolve_n)),
-            "gt_mm": bcd_mm(resample_polyline(e.boundary_polyline, 0.0005), truth),
-            "inverted": int(e.inverted),
-        }
+    out = table_rows(ests, final_cs, full, truth, cfg.revolve_n)
     facts = {
         "task": task, "mass_kg": mass_kg, "observations": n_obs, "failed_steps": failed,
         "mean_section_points": float(np.mean(sizes)) if sizes else float(len(first)),
