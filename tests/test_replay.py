@@ -131,3 +131,57 @@ def test_replay_all_episodes_on_two_processes(tmp_path, capsys):
     assert out["identical"] and [e["episode"] for e in out["episodes"]] == [0, 1]
     assert main(["replay", str(tmp_path / "two.zarr"), "--episode", "5"]) == 2  # a clear error, no work
     assert "out of range" in capsys.readouterr().err
+
+
+def _rewrite_frames(store_path, camera: str, compressor, delta: bool = False) -> None:
+    """Rewrite one camera's images with another codec (what a store from an older build holds)."""
+    import numcodecs
+    import zarr
+
+    g = zarr.open_group(str(store_path), mode="r+")
+    for key in ("depth", "color"):
+        a = g[f"frames/episode_0/{camera}/{key}"]
+        data = np.asarray(a[...])
+        del g[f"frames/episode_0/{camera}/{key}"]
+        b = g.create_array(f"frames/episode_0/{camera}/{key}", shape=data.shape, chunks=(8, *data.shape[1:]),
+                           dtype=data.dtype, compressors=compressor, fill_value=0,
+                           filters=[numcodecs.Delta(dtype=data.dtype.str)] if delta else None)
+        b[...] = data
+
+
+def test_frames_of_older_codecs_read_and_replay_identically(recorded, tmp_path):
+    """Session-1 stores hold zstd + bit-shuffled frames: they read (chunk files decoded directly or,
+    for a layout we do not write, through zarr) exactly as zarr reads them, and replay unchanged."""
+    import shutil
+
+    import numcodecs
+    import zarr
+
+    p = tmp_path / "older.zarr"
+    shutil.copytree(recorded, p)
+    _rewrite_frames(p, "top", numcodecs.Blosc(cname="zstd", clevel=1, shuffle=numcodecs.Blosc.BITSHUFFLE))
+    _rewrite_frames(p, "side", numcodecs.Zstd(level=3), delta=True)  # a layout read through zarr
+    st = EpisodeStore.open(p)
+    g = zarr.open_group(str(p), mode="r")
+    for cam in ("top", "side"):
+        n = g[f"frames/episode_0/{cam}/depth"].shape[0]
+        for a, b in ((0, n), (3, 17), (8, 16), (n - 2, n + 5), (5, 5)):
+            d, c = st.read_frame_images(0, cam, a, b)
+            assert np.array_equal(d, g[f"frames/episode_0/{cam}/depth"][a:b])
+            assert np.array_equal(c, g[f"frames/episode_0/{cam}/color"][a:b])
+    small = st.read_frames(0, "top", ["t", "T_W_C", "finger_pose"])
+    assert np.array_equal(small["T_W_C"], g["frames/episode_0/top/T_W_C"][...])
+    r = replay_episode(st, 0)
+    assert r.identical, r.diffs
+    assert r.n_frames == st.episodes[0]["n_frames"]
+
+
+def test_a_missing_frame_chunk_names_the_file_and_key(recorded, tmp_path):
+    import shutil
+
+    p = tmp_path / "broken.zarr"
+    shutil.copytree(recorded, p)
+    chunk = p / "frames" / "episode_0" / "top" / "depth" / "1.0.0"
+    chunk.write_bytes(b"not a blosc chunk")
+    with pytest.raises(ValueError, match=r"frames/episode_0/top/depth.*1\.0\.0"):
+        EpisodeStore.open(p).read_frame_images(0, "top", 0, 16)

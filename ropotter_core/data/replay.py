@@ -65,7 +65,14 @@ def _pose(v: np.ndarray) -> Pose | None:
 
 
 def _frame_stream(store: EpisodeStore, k: int):
-    """Yield (seq, tick, CameraFrame, finger Pose | None) over all cameras in recorded order."""
+    """Yield (seq, tick, CameraFrame, finger Pose | None) over all cameras in recorded order.
+
+    Images are read ``BATCH`` frames per zarr call, and the next batch of each camera is read by a
+    background thread while perception works on the current one (file reads and blosc decoding
+    release the GIL), so decoding overlaps perception instead of adding to it.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
     cams = store.frame_cameras(k)
     heads = []
     for cam in cams:
@@ -76,18 +83,28 @@ def _frame_stream(store: EpisodeStore, k: int):
         small = store.read_frames(k, cam, ["seq", "tick", "t", "index", "T_W_C", "finger_pose"])
         heads.append((cam, g, intr, float(a["depth_scale"]), small))
     order = sorted((int(s), ci, j) for ci, h in enumerate(heads) for j, s in enumerate(h[4]["seq"]))
-    cache: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
-    for seq, ci, j in order:
-        cam, g, intr, scale, small = heads[ci]
-        start, depth, color = cache.get(ci, (-1, None, None))
-        if depth is None or not (start <= j < start + len(depth)):
-            start = j
-            depth = np.asarray(g["depth"][j: j + BATCH])
-            color = np.asarray(g["color"][j: j + BATCH])
-            cache[ci] = (start, depth, color)
-        fr = CameraFrame(cam, depth[j - start], scale, color[j - start], intr, small["T_W_C"][j],
-                         float(small["t"][j]), int(small["index"][j]))
-        yield seq, int(small["tick"][j]), fr, _pose(small["finger_pose"][j])
+
+    def read(ci: int, start: int) -> tuple[int, np.ndarray, np.ndarray]:
+        depth, color = store.read_frame_images(k, heads[ci][0], start, start + BATCH)
+        return start, depth, color
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="replay-frames") as pool:
+        ahead: dict[int, Any] = {ci: pool.submit(read, ci, 0) for ci in range(len(heads))}
+        cur: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
+        for seq, ci, j in order:
+            cam, _, intr, scale, small = heads[ci]
+            start, depth, color = cur.get(ci, (-1, None, None))
+            if depth is None or not (start <= j < start + len(depth)):
+                start, depth, color = ahead[ci].result()
+                if not (start <= j < start + len(depth)):  # frames out of camera order: read directly
+                    start, depth, color = read(ci, j)
+                cur[ci] = (start, depth, color)
+                if start + len(depth) < len(small["seq"]):
+                    ahead[ci] = pool.submit(read, ci, start + len(depth))
+            pose = small["finger_pose"][j]
+            fr = CameraFrame(cam, depth[j - start], scale, color[j - start], intr, small["T_W_C"][j],
+                             float(small["t"][j]), int(small["index"][j]))
+            yield seq, int(small["tick"][j]), fr, _pose(pose)
 
 
 def _recorded_obs(store: EpisodeStore, k: int) -> dict[str, np.ndarray]:

@@ -58,10 +58,12 @@ def _data_compressor():
 def _frame_compressor(kind: str):
     import numcodecs
 
-    # measured on the cell's frames: depth (noisy uint16) 3.1x with bit shuffle (1.8x plain zstd),
-    # colour 43x with byte shuffle; both under 1 ms a frame at level 1
-    shuffle = numcodecs.Blosc.BITSHUFFLE if kind == "depth" else numcodecs.Blosc.SHUFFLE
-    return numcodecs.Blosc(cname="zstd", clevel=1, shuffle=shuffle)
+    # measured on the cell's frames (tests/data session, 1 thread): blosc-lz4 with byte shuffle decodes
+    # in 0.03 ms a frame (depth) and 0.02 ms (colour) against 0.19 / 0.10 ms for the zstd level 1 +
+    # bit shuffle used before, for 2.0-3.6x (depth) and 29-31x (colour) instead of 3.1-6.0x and 57-62x.
+    # Replay decodes every frame, so decoding speed wins; zarr reads the codec from each array's
+    # metadata, so stores written with the older codec open unchanged.
+    return numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.SHUFFLE)
 
 
 def chunk_rows(shape: tuple[int, ...], target_bytes: int = 1 << 20, itemsize: int = 4) -> int:
@@ -286,7 +288,50 @@ class EpisodeStore:
         self.frames_group(k, camera)  # a clear error when the camera has no frames
         prefix = f"frames/episode_{self.episode(k).index}/{camera}"
         keys = keys or list(schema.FRAME_KEYS)
+        if sl is None:
+            return {key: self._read_rows(f"{prefix}/{key}", 0, None) for key in keys}
         return {key: self._read(f"{prefix}/{key}", sl) for key in keys}
+
+    def read_frame_images(self, k: int, camera: str, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        """Depth and colour images ``start:stop`` of one camera (what replay reads, batch by batch).
+
+        zarr spends about 1 ms of Python and event-loop overhead per call and chunk, ten times what
+        decoding a frame costs, so format-2 frame arrays in the layout we write (C order, no filters,
+        chunked along the frame axis only) are read by decoding their chunk files directly with the
+        codec named in their metadata; anything else goes through zarr.
+        """
+        prefix = f"frames/episode_{self.episode(k).index}/{camera}"
+        if f"{prefix}/depth" not in getattr(self, "_direct", {}):
+            self.frames_group(k, camera)  # a clear error when the camera has no frames
+        return tuple(self._read_rows(f"{prefix}/{key}", start, stop) for key in ("depth", "color"))
+
+    def _read_rows(self, key: str, start: int, stop: int | None) -> np.ndarray:
+        """Rows ``start:stop`` of ``key`` (decoding chunk files directly where ``_direct_layout`` allows)."""
+        direct = getattr(self, "_direct", None)
+        if direct is None or self.writable:  # a writable store changes under us: look again every time
+            direct = self._direct = {}
+        if key not in direct:
+            direct[key] = _direct_layout(self.path / key / ".zarray", self._array(key))
+        layout = direct[key]
+        if layout is None:
+            return self._read(key, slice(start, stop))
+        codec, rows, shape, dtype, sep = layout
+        start, stop = max(0, int(start)), shape[0] if stop is None else min(shape[0], int(stop))
+        if stop <= start:
+            return np.empty((0, *shape[1:]), dtype=dtype)
+        out = np.empty((stop - start, *shape[1:]), dtype=dtype)
+        for c in range(start // rows, (stop - 1) // rows + 1):
+            name = sep.join([str(c)] + ["0"] * (len(shape) - 1))
+            try:
+                raw = (self.path / key / name).read_bytes()
+                block = np.frombuffer(codec.decode(raw), dtype=dtype).reshape((rows, *shape[1:]))
+            except FileNotFoundError:
+                block = np.zeros((rows, *shape[1:]), dtype=dtype)  # never written: the fill value
+            except Exception as e:
+                raise StoreError(f"{self.path}: key '{key}' chunk {name} unreadable ({type(e).__name__}: {e})") from None
+            lo, hi = max(start, c * rows), min(stop, (c + 1) * rows)
+            out[lo - start: hi - start] = block[lo - c * rows: hi - c * rows]
+        return out
 
     def size_bytes(self, sub: str = "") -> int:
         p = self.path / sub if sub else self.path
@@ -616,6 +661,31 @@ class StagingEpisode:
         self.closed = True
         shutil.rmtree(self.store.path / STAGING)
         self.store._reopen()
+
+
+def _direct_layout(meta_file: Path, arr) -> tuple | None:
+    """(codec, rows per chunk, shape, dtype, separator) when a format-2 array's chunk files can be
+    decoded directly (C order, no filters, zero fill, chunked along axis 0 only); else None."""
+    import json
+
+    import numcodecs
+
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, ValueError):
+        return None
+    shape, chunks = tuple(meta.get("shape", ())), tuple(meta.get("chunks", ()))
+    ok = (meta.get("zarr_format") == 2 and meta.get("order") == "C" and not meta.get("filters")
+          and meta.get("compressor") and meta.get("fill_value") in (0, None) and len(shape) == len(chunks) >= 1
+          and tuple(chunks[1:]) == tuple(shape[1:]) and tuple(arr.shape) == shape)
+    if not ok:
+        return None
+    try:
+        codec = numcodecs.get_codec(dict(meta["compressor"]))
+        dtype = np.dtype(meta["dtype"])
+    except Exception:
+        return None
+    return codec, int(chunks[0]), shape, dtype, meta.get("dimension_separator", ".")
 
 
 def _jsonable(x: Any) -> Any:
