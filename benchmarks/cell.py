@@ -69,17 +69,25 @@ def _cell_loop(task: str, mass: float, seconds: float, dt: float, progress: bool
     }
 
 
-def _loop_in_subprocess(pythonpath: str, args: argparse.Namespace) -> dict:
+def _loop_in_subprocess(package_root: str, args: argparse.Namespace) -> dict:
+    """``_cell_loop`` in a fresh process that imports ``ropotter_core`` from ``package_root``."""
     code = (
-        "import json, sys; from benchmarks.cell import _cell_loop; "
-        f"print(json.dumps(_cell_loop({args.task!r}, {args.mass!r}, {args.seconds!r}, {args.dt!r}, False)))"
+        "import json, ropotter_core; from benchmarks.cell import _cell_loop; "
+        f"r = _cell_loop({args.task!r}, {args.mass!r}, {args.seconds!r}, {args.dt!r}, False); "
+        "r['package'] = ropotter_core.__file__; print(json.dumps(r))"
     )
-    env = dict(os.environ, PYTHONPATH=pythonpath)
     root = Path(__file__).resolve().parent.parent
-    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([package_root, str(root)]))
+    # the working directory comes first on sys.path: run where the package under test is
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=package_root, env=env, capture_output=True, text=True
+    )
     if out.returncode != 0:
-        raise RuntimeError(f"cell loop failed under PYTHONPATH={pythonpath}: {out.stderr.strip()[-2000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+        raise RuntimeError(f"cell loop failed for {package_root}: {out.stderr.strip()[-2000:]}")
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    if not Path(r["package"]).resolve().is_relative_to(Path(package_root).resolve()):
+        raise RuntimeError(f"cell loop imported {r['package']}, not the package under {package_root}")
+    return r
 
 
 def _against(args: argparse.Namespace) -> dict:
@@ -97,7 +105,7 @@ def _against(args: argparse.Namespace) -> dict:
         ours, theirs = [], []
         for _ in tqdm(range(args.rounds), desc=f"ours vs {args.against}", leave=False):
             ours.append(_loop_in_subprocess(str(root), args))
-            theirs.append(_loop_in_subprocess(os.pathsep.join([tmp, str(root)]), args))
+            theirs.append(_loop_in_subprocess(tmp, args))
     sim = ours[0]["n_ticks"] * args.dt
 
     def med(runs: list[dict], key: str) -> float:

@@ -259,12 +259,6 @@ class _CameraRays:
         v1 = min(math.ceil(v.max()) + margin + 1, H)
         return v0, max(v1, v0), u0, max(u1, u0)
 
-    def rect(self, per_pixel: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
-        """Rows of a per-pixel (HW, C) array inside an image rectangle, in box_pixels order."""
-        v0, v1, u0, u1 = box
-        H, W = self.cam.height, self.cam.width
-        return per_pixel.reshape(H, W, -1)[v0:v1, u0:u1].reshape(-1, per_pixel.shape[1])
-
     def near_segment(
         self, box: tuple[int, int, int, int], a: np.ndarray, b: np.ndarray, rho: float
     ) -> np.ndarray:
@@ -327,8 +321,12 @@ _LUTS = {
 }
 
 
+_RGB = np.dtype("V3")  # one pixel's three colour bytes as one item: fancy indexing copies items, not rows
+
+
 def _paint(color: np.ndarray, px: np.ndarray, lut: np.ndarray, shade: np.ndarray) -> None:
-    color[px] = lut[(shade * 255.0).astype(np.uint8)]
+    """Colour (HW, 3) uint8 pixels ``px`` from a brightness LUT at ``shade`` in [0, 1]."""
+    color.view(_RGB)[px, 0] = lut.view(_RGB)[:, 0].take((shade * 255.0).astype(np.uint8))
 
 
 def _shade(normal: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -474,9 +472,16 @@ class SimCameras:
         boxes = [self._rays[i].box(self._clay_box) if self._scene is not None else None for i in range(n)]
         hits = [None] * n
         if self._scene is not None:
-            rays = np.concatenate([self._rays[i].rect(self._rays[i].rays32, boxes[i]) for i in range(n)])
+            sizes = [(b[1] - b[0]) * (b[3] - b[2]) for b in boxes]
+            rays = np.empty((sum(sizes), 6), dtype=np.float32)
+            off = 0
+            for i, (v0, v1, u0, u1) in enumerate(boxes):
+                cam = self._rays[i].cam
+                grid = self._rays[i].rays32.reshape(cam.height, cam.width, 6)
+                rays[off : off + sizes[i]].reshape(v1 - v0, u1 - u0, 6)[:] = grid[v0:v1, u0:u1]
+                off += sizes[i]
             if len(rays):
-                ans = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
+                ans = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
                 th, nr = ans["t_hit"].numpy(), ans["primitive_normals"].numpy()
                 off = 0
                 for i in range(n):
@@ -497,10 +502,10 @@ class SimCameras:
             if hits[i] is not None:
                 tt, nn = hits[i]
                 p = cr.box_pixels(boxes[i])
-                closer = tt < L.depth[p]  # a miss is inf: never closer
-                q = p[closer]
-                L.depth[q] = tt[closer]
-                _paint(L.color, q, _LUTS["clay"], _shade(nn[closer], None))
+                closer = tt < L.depth.take(p)  # a miss is inf: never closer
+                q = p.compress(closer)
+                L.depth[q] = tt.compress(closer)
+                _paint(L.color, q, _LUTS["clay"], _shade(nn.compress(closer, axis=0), None))
                 L.window[0] = self._layer_fields(cr, L, boxes[i])
             L.marker_ok[:] = L.depth[cr.marker_px] >= cr.bg_depth[cr.marker_px]  # paint not hidden by clay
 
@@ -572,14 +577,16 @@ class SimCameras:
         """Paint the markers (they turn with the wheel) where the clay does not hide them."""
         cr = self._rays[i]
         cand = cr.marker_candidates([wheel_angle + a0 for a0 in self._marker_offsets])
-        cand = cand[self._layers[i].marker_ok[cand]]
+        cand = cand.compress(self._layers[i].marker_ok.take(cand))
         if len(cand) == 0:
             return
-        ids = self.wheel.marker_at_angle(cr.marker_xy[cand], wheel_angle)
+        ids = self.wheel.marker_at_angle(cr.marker_xy.take(cand, axis=0), wheel_angle)
         for m, lut in enumerate(self._marker_luts):
-            hit = cand[ids == m]
+            hit = cand.compress(ids == m)
             if len(hit):
-                color[cr.marker_px[hit]] = lut[cr.marker_level[hit]]
+                color.view(_RGB)[cr.marker_px.take(hit), 0] = lut.view(_RGB)[:, 0].take(
+                    cr.marker_level.take(hit)
+                )
 
     def _finger_mesh_scene(self):
         """The finger as a static mesh in its own frame F: rays are moved into F instead of the
@@ -634,19 +641,19 @@ class SimCameras:
         for i, p in pix.items():
             cr = self._rays[i]
             rays[off : off + len(p), :3] = (cr.origin - a) @ R  # R^T (o - a)
-            rays[off : off + len(p), 3:] = cr.dirs[p] @ R
+            rays[off : off + len(p), 3:] = cr.dirs.take(p, axis=0) @ R
             off += len(p)
-        ans = self._finger_mesh_scene().cast_rays(o3d.core.Tensor(rays), nthreads=1)
+        ans = self._finger_mesh_scene().cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=1)
         th, nr = ans["t_hit"].numpy(), ans["primitive_normals"].numpy()
         off = 0
         for i, p in pix.items():
             k = len(p)
             tt, nn = th[off : off + k], nr[off : off + k]
             off += k
-            closer = tt < self._layers[i].depth[p]  # a miss is inf: never closer
-            q = p[closer]
-            out[i] = (out[i][0], q, tt[closer])
-            _paint(color[i], q, _LUTS["finger"], _shade(nn[closer] @ R.T, None))
+            closer = tt < self._layers[i].depth.take(p)  # a miss is inf: never closer
+            q = p.compress(closer)
+            out[i] = (out[i][0], q, tt.compress(closer))
+            _paint(color[i], q, _LUTS["finger"], _shade(nn.compress(closer, axis=0) @ R.T, None))
         return out
 
     @staticmethod
