@@ -7,6 +7,11 @@ Each session runs the scripted bowl trajectory (``cell.scripts.bowl_trajectory``
 * ``Reference CS [Observed]``: the final unoccluded cross-section itself (cs = 0 by definition);
 * ``Mesh w/o Contact``, ``Mesh w/o ARAP``, ``Mesh [Proposed]``: ``MeshEstimator`` with its options.
 
+The estimators step every control tick (Algorithm 1's time step: the finger from the arm's joint
+angles, the latest observation refitted). ``session.MeshTracker`` (demonstrations, replay, the console)
+steps once per observation; measured on the same two 60 s bowls that costs the proposed mesh cs/fp/gt
+1.086/0.915/1.313 -> 1.240/0.958/1.132 mm, and there w/o ARAP (1.192/0.951/1.385) beats it on cs/fp.
+
 Metrics, as the paper defines them (UCD = mean unsquared nearest-neighbour distance, mm):
 ``cs_mm`` = UCD(final unoccluded observed cross-section -> the prediction's points: mesh vertices),
 ``fp_mm`` = UCD(final unoccluded observed full cloud -> the prediction revolved about the wheel axis),
@@ -15,11 +20,10 @@ and ``gt_mm`` (which the paper could not measure) = BCD(the prediction's boundar
 
 Sources. ``source = "cell"`` (the default) runs the simulated cell: its two ray-cast RGB-D cameras
 see the clay with real occlusion by the finger and by the bowl's own walls, perception merges a
-revolution, and the estimator gets each merged observation's section (``session.section_points``: the
-masked dense cross-section, what ``session.MeshTracker`` feeds it in demonstrations and the console). ``"ground_truth"`` is a
-fast stand-in for studies and tests: the clay model's true cross-section through a line-of-sight test
-in the section plane:
-a point is seen when the straight line to one of two cameras (above the wheel, and level with the
+revolution, and the estimator gets each merged observation's section (``session.section_points``:
+the masked dense cross-section, what ``session.MeshTracker`` feeds it everywhere else).
+``"ground_truth"`` is a fast stand-in for studies and tests: the clay model's true cross-section
+through a line-of-sight test in the section plane: a point is seen when the straight line to one of two cameras (above the wheel, and level with the
 clay at the side, which over one revolution sees both halves) crosses neither the clay's own section
 (the bowl's walls hide its inside) nor the finger's trace grown by ``finger_shadow`` (the finger hides
 the clay next to it). The final "unoccluded" observation is taken with the finger lifted away.
