@@ -144,6 +144,7 @@ class _Layer(NamedTuple):
     dropp: np.ndarray  # (HW,) float32 chance of no return (depth edges, random)
     marker_ok: np.ndarray  # per marker_px: the wheel's paint is not hidden by clay
     window: list  # [(v0, v1, u0, u1) or None]: where the clay's rectangle last changed the layer
+    rows: list  # [r0, r1]: the image rows holding every valid pixel (none outside them)
 
 
 class _CameraRays:
@@ -169,6 +170,7 @@ class _CameraRays:
         self.u_f = np.arange(W, dtype=np.float64)
         self.v_f = np.arange(H, dtype=np.float64)
         self._t, self._R = cam.T_W_C[:3, 3].copy(), R.copy()
+        self._f2, self._c2 = np.array([self.K.fx, self.K.fy]), np.array([self.K.cx, self.K.cy])
         self._cast_background(wheel)
 
     def _cast_background(self, wheel: WheelConfig) -> None:
@@ -246,35 +248,36 @@ class _CameraRays:
     def box(self, points_w: np.ndarray, margin: int = 2) -> tuple[int, int, int, int]:
         """Image rectangle (v0, v1, u0, u1) that holds the projection of ``points_w`` (N,3)."""
         pc = (points_w - self._t) @ self._R
-        z = pc[:, 2]
         H, W = self.cam.height, self.cam.width
-        if z.min() <= 1e-3:  # something at or behind the camera: the whole image
+        if pc[:, 2].min() <= 1e-3:  # something at or behind the camera: the whole image
             return 0, H, 0, W
-        K = self.K
-        u = K.fx * pc[:, 0] / z + K.cx
-        v = K.fy * pc[:, 1] / z + K.cy
-        u0 = max(math.floor(u.min()) - margin, 0)
-        u1 = min(math.ceil(u.max()) + margin + 1, W)
-        v0 = max(math.floor(v.min()) - margin, 0)
-        v1 = min(math.ceil(v.max()) + margin + 1, H)
+        uv = pc[:, :2] * self._f2
+        uv /= pc[:, 2:]
+        uv += self._c2
+        (umin, vmin), (umax, vmax) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
+        u0 = max(math.floor(umin) - margin, 0)
+        u1 = min(math.ceil(umax) + margin + 1, W)
+        v0 = max(math.floor(vmin) - margin, 0)
+        v1 = min(math.ceil(vmax) + margin + 1, H)
         return v0, max(v1, v0), u0, max(u1, u0)
 
     def near_segment(
         self, box: tuple[int, int, int, int], a: np.ndarray, b: np.ndarray, rho: float
     ) -> np.ndarray:
         """Pixels of ``box`` within the image-space reach of a capsule (segment ab, radius rho)."""
-        pc = (np.stack([a, b]) - self._t) @ self._R
-        z_near = pc[:, 2].min() - rho
+        (xa, ya, za), (xb, yb, zb) = ((np.stack([a, b]) - self._t) @ self._R).tolist()
+        z_near = min(za, zb) - rho
         if z_near <= 1e-3:
             return self.box_pixels(box)
         K = self.K
-        uv = np.column_stack([K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy])
+        ua, va = K.fx * xa / za + K.cx, K.fy * ya / za + K.cy
+        ub, vb = K.fx * xb / zb + K.cx, K.fy * yb / zb + K.cy
         reach = K.fx * rho / z_near + 1.5
         v0, v1, u0, u1 = box
         # distances from the projected segment, by broadcasting a row of u against a column of v
-        pu = self.u_f[u0:u1] - uv[0, 0]
-        pv = (self.v_f[v0:v1] - uv[0, 1])[:, None]
-        su, sv = uv[1] - uv[0]
+        pu = self.u_f[u0:u1] - ua
+        pv = (self.v_f[v0:v1] - va)[:, None]
+        su, sv = ub - ua, vb - va
         L2 = su * su + sv * sv
         if L2 > 1e-12:
             t = (pv * sv + pu * su) / L2
@@ -415,6 +418,9 @@ class SimCameras:
         self._layers_for = None
         self._finger_scene = None
         self._checked: ClayState | None = None
+        phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+        ring = np.column_stack([np.cos(phi), np.sin(phi), np.zeros(24)])
+        self._unit_cylinder = np.vstack([ring, ring])
         rho = self.finger.radius
         self._finger_corners = (
             np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float) * rho
@@ -453,13 +459,11 @@ class SimCameras:
         scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
         self._scene = scene
         self.scene_builds += 1
-        R = float(clay.profile[:, 1].max()) * 1.01 + 1e-4
-        H = clay.height + 1e-4
-        phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
-        ring = np.column_stack([R * np.cos(phi), R * np.sin(phi)])
-        self._clay_box = np.vstack(
-            [np.column_stack([ring, np.zeros(24)]), np.column_stack([ring, np.full(24, H)])]
-        )
+        # the clay's bounding cylinder as 48 points (a 24-gon at the base and at the top)
+        box = self._unit_cylinder.copy()
+        box[:, :2] *= float(clay.profile[:, 1].max()) * 1.01 + 1e-4
+        box[24:, 2] = clay.height + 1e-4
+        self._clay_box = box
         return scene
 
     # ---- rendering ----------------------------------------------------------------------------
@@ -492,7 +496,7 @@ class SimCameras:
             self._layers = [
                 _Layer(
                     cr.bg_depth.copy(), cr.bg_color.copy(), cr.bg_valid.copy(), cr.bg_sigma.copy(),
-                    cr.bg_dropp.copy(), np.ones(len(cr.marker_px), dtype=bool), [None],
+                    cr.bg_dropp.copy(), np.ones(len(cr.marker_px), dtype=bool), [None], [0, cr.cam.height],
                 )
                 for cr in self._rays
             ]  # fmt: skip
@@ -508,6 +512,8 @@ class SimCameras:
                 _paint(L.color, q, _LUTS["clay"], _shade(nn.compress(closer, axis=0), None))
                 L.window[0] = self._layer_fields(cr, L, boxes[i])
             L.marker_ok[:] = L.depth[cr.marker_px] >= cr.bg_depth[cr.marker_px]  # paint not hidden by clay
+            rows = np.flatnonzero(L.valid.reshape(cr.cam.height, cr.cam.width).any(axis=1))
+            L.rows[:] = [int(rows[0]), int(rows[-1]) + 1] if len(rows) else [0, 0]
 
     @staticmethod
     def _restore_background(cr: _CameraRays, L: _Layer) -> None:
@@ -613,7 +619,7 @@ class SimCameras:
         """
         import open3d as o3d
 
-        w, x, y, z = pose.quat_wxyz
+        w, x, y, z = pose.quat_wxyz.tolist()
         R = np.array(
             [
                 [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -683,7 +689,7 @@ class SimCameras:
 
         The whole image takes depth, validity, sigma and dropout odds from the cached background +
         clay layer; only the finger's rectangle (``finger`` = (box, pixels, depths)) is recomputed
-        and patched in.
+        and patched in. Rows without any return (the side camera's sky) are 0 without any work.
         """
         cr = self._rays[i]
         cam = cr.cam
@@ -691,32 +697,42 @@ class SimCameras:
         n = H * W
         nz = cam.noise
         L = self._layers[i]
-        q = np.empty(n, dtype=np.float32)
+        r0, r1 = L.rows
+        if finger is not None:
+            v0, v1 = finger[0][:2]
+            if v1 > v0:
+                a0, a1 = max(v0 - 1, 0), min(v1 + 1, H)
+                r0, r1 = (a0, a1) if r1 <= r0 else (min(r0, a0), max(r1, a1))
+        sl = slice(r0 * W, r1 * W)
+        q = np.empty((r1 - r0) * W, dtype=np.float32)
         noise = u = None
         if nz.enabled:
             off_n = int(self._rng.integers(0, len(self._bank_n) - n))
             off_u = int(self._rng.integers(0, len(self._bank_u) - n))
             noise = self._bank_n[off_n : off_n + n]
             u = self._bank_u[off_u : off_u + n]
-            np.multiply(L.sigma, noise, out=q)
-            q += L.depth
-            keep = u >= L.dropp
-            keep &= L.valid
+            np.multiply(L.sigma[sl], noise[sl], out=q)
+            q += L.depth[sl]
+            keep = u[sl] >= L.dropp[sl]
+            keep &= L.valid[sl]
         else:
-            q[:] = L.depth
-            keep = L.valid.copy()
+            q[:] = L.depth[sl]
+            keep = L.valid[sl].copy()
         if finger is not None:
-            self._patch_finger(i, finger, q.reshape(H, W), keep.reshape(H, W), noise, u)
+            self._patch_finger(i, finger, q.reshape(-1, W), keep.reshape(-1, W), noise, u, r0)
         q *= 1.0 / cam.depth_scale
         q += 0.5
         np.clip(q, 1, 65535, out=q)
-        out = q.astype(np.uint16)
-        out *= keep  # no return: 0
+        out = np.zeros(n, dtype=np.uint16)
+        o = out[sl]
+        o[:] = q
+        o *= keep  # no return: 0
         return out.reshape(H, W)
 
-    def _patch_finger(self, i, finger, q, keep, noise, u) -> None:
+    def _patch_finger(self, i, finger, q, keep, noise, u, row0: int = 0) -> None:
         """Depth and keep mask inside the finger's rectangle (grown by a pixel for the edges around
-        it), from validity, sigma and depth edges recomputed there. ``q``, ``keep``: (H, W) views."""
+        it), from validity, sigma and depth edges recomputed there. ``q``, ``keep``: views of image
+        rows from ``row0`` on, holding the whole rectangle."""
         (v0, v1, u0, u1), px, t = finger
         if v1 <= v0 or u1 <= u0:
             return
@@ -734,9 +750,10 @@ class SimCameras:
         ok = np.isfinite(sub) & (sub >= cam.min_range) & (sub <= cam.max_range)
         valid = L.valid.reshape(H, W)[a0:a1, b0:b1].copy()
         valid[iv0:iv1, iu0:iu1] = ok
+        w0, w1 = a0 - row0, a1 - row0
         if not nz.enabled:
-            q[a0:a1, b0:b1] = zi
-            keep[a0:a1, b0:b1] = valid
+            q[w0:w1, b0:b1] = zi
+            keep[w0:w1, b0:b1] = valid
             return
         sigma = L.sigma.reshape(H, W)[a0:a1, b0:b1].copy()
         sigma[iv0:iv1, iu0:iu1] = nz.sigma(np.where(ok, sub, 0.0))
@@ -745,6 +762,6 @@ class SimCameras:
         ui = u.reshape(H, W)[a0:a1, b0:b1]
         sigma *= ni
         sigma += zi
-        q[a0:a1, b0:b1] = sigma
+        q[w0:w1, b0:b1] = sigma
         drop = (edge & (ui < nz.edge_dropout)) | (ui > 1.0 - nz.random_dropout)
-        keep[a0:a1, b0:b1] = valid & ~drop
+        keep[w0:w1, b0:b1] = valid & ~drop
