@@ -144,7 +144,6 @@ class _Layer(NamedTuple):
     dropp: np.ndarray  # (HW,) float32 chance of no return (depth edges, random)
     marker_ok: np.ndarray  # per marker_px: the wheel's paint is not hidden by clay
     window: list  # [(v0, v1, u0, u1) or None]: where the clay's rectangle last changed the layer
-    rows: list  # [r0, r1]: the image rows holding every valid pixel (none outside them)
 
 
 class _CameraRays:
@@ -496,7 +495,7 @@ class SimCameras:
             self._layers = [
                 _Layer(
                     cr.bg_depth.copy(), cr.bg_color.copy(), cr.bg_valid.copy(), cr.bg_sigma.copy(),
-                    cr.bg_dropp.copy(), np.ones(len(cr.marker_px), dtype=bool), [None], [0, cr.cam.height],
+                    cr.bg_dropp.copy(), np.ones(len(cr.marker_px), dtype=bool), [None],
                 )
                 for cr in self._rays
             ]  # fmt: skip
@@ -512,8 +511,6 @@ class SimCameras:
                 _paint(L.color, q, _LUTS["clay"], _shade(nn.compress(closer, axis=0), None))
                 L.window[0] = self._layer_fields(cr, L, boxes[i])
             L.marker_ok[:] = L.depth[cr.marker_px] >= cr.bg_depth[cr.marker_px]  # paint not hidden by clay
-            rows = np.flatnonzero(L.valid.reshape(cr.cam.height, cr.cam.width).any(axis=1))
-            L.rows[:] = [int(rows[0]), int(rows[-1]) + 1] if len(rows) else [0, 0]
 
     @staticmethod
     def _restore_background(cr: _CameraRays, L: _Layer) -> None:
@@ -689,7 +686,7 @@ class SimCameras:
 
         The whole image takes depth, validity, sigma and dropout odds from the cached background +
         clay layer; only the finger's rectangle (``finger`` = (box, pixels, depths)) is recomputed
-        and patched in. Rows without any return (the side camera's sky) are 0 without any work.
+        and patched in.
         """
         cr = self._rays[i]
         cam = cr.cam
@@ -697,42 +694,32 @@ class SimCameras:
         n = H * W
         nz = cam.noise
         L = self._layers[i]
-        r0, r1 = L.rows
-        if finger is not None:
-            v0, v1 = finger[0][:2]
-            if v1 > v0:
-                a0, a1 = max(v0 - 1, 0), min(v1 + 1, H)
-                r0, r1 = (a0, a1) if r1 <= r0 else (min(r0, a0), max(r1, a1))
-        sl = slice(r0 * W, r1 * W)
-        q = np.empty((r1 - r0) * W, dtype=np.float32)
+        q = np.empty(n, dtype=np.float32)
         noise = u = None
         if nz.enabled:
             off_n = int(self._rng.integers(0, len(self._bank_n) - n))
             off_u = int(self._rng.integers(0, len(self._bank_u) - n))
             noise = self._bank_n[off_n : off_n + n]
             u = self._bank_u[off_u : off_u + n]
-            np.multiply(L.sigma[sl], noise[sl], out=q)
-            q += L.depth[sl]
-            keep = u[sl] >= L.dropp[sl]
-            keep &= L.valid[sl]
+            np.multiply(L.sigma, noise, out=q)
+            q += L.depth
+            keep = u >= L.dropp
+            keep &= L.valid
         else:
-            q[:] = L.depth[sl]
-            keep = L.valid[sl].copy()
+            q[:] = L.depth
+            keep = L.valid.copy()
         if finger is not None:
-            self._patch_finger(i, finger, q.reshape(-1, W), keep.reshape(-1, W), noise, u, r0)
+            self._patch_finger(i, finger, q.reshape(H, W), keep.reshape(H, W), noise, u)
         q *= 1.0 / cam.depth_scale
         q += 0.5
         np.clip(q, 1, 65535, out=q)
-        out = np.zeros(n, dtype=np.uint16)
-        o = out[sl]
-        o[:] = q
-        o *= keep  # no return: 0
+        out = q.astype(np.uint16)
+        out *= keep  # no return: 0
         return out.reshape(H, W)
 
-    def _patch_finger(self, i, finger, q, keep, noise, u, row0: int = 0) -> None:
+    def _patch_finger(self, i, finger, q, keep, noise, u) -> None:
         """Depth and keep mask inside the finger's rectangle (grown by a pixel for the edges around
-        it), from validity, sigma and depth edges recomputed there. ``q``, ``keep``: views of image
-        rows from ``row0`` on, holding the whole rectangle."""
+        it), from validity, sigma and depth edges recomputed there. ``q``, ``keep``: (H, W) views."""
         (v0, v1, u0, u1), px, t = finger
         if v1 <= v0 or u1 <= u0:
             return
@@ -750,10 +737,9 @@ class SimCameras:
         ok = np.isfinite(sub) & (sub >= cam.min_range) & (sub <= cam.max_range)
         valid = L.valid.reshape(H, W)[a0:a1, b0:b1].copy()
         valid[iv0:iv1, iu0:iu1] = ok
-        w0, w1 = a0 - row0, a1 - row0
         if not nz.enabled:
-            q[w0:w1, b0:b1] = zi
-            keep[w0:w1, b0:b1] = valid
+            q[a0:a1, b0:b1] = zi
+            keep[a0:a1, b0:b1] = valid
             return
         sigma = L.sigma.reshape(H, W)[a0:a1, b0:b1].copy()
         sigma[iv0:iv1, iu0:iu1] = nz.sigma(np.where(ok, sub, 0.0))
@@ -762,6 +748,6 @@ class SimCameras:
         ui = u.reshape(H, W)[a0:a1, b0:b1]
         sigma *= ni
         sigma += zi
-        q[w0:w1, b0:b1] = sigma
+        q[a0:a1, b0:b1] = sigma
         drop = (edge & (ui < nz.edge_dropout)) | (ui > 1.0 - nz.random_dropout)
-        keep[w0:w1, b0:b1] = valid & ~drop
+        keep[a0:a1, b0:b1] = valid & ~drop
