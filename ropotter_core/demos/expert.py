@@ -331,7 +331,9 @@ class BowlExpert:
         lifts about 0.9x what the previous pair did almost whatever its inside step -- the outside pass
         pushes clay back inward and the next inside pass lifts it -- while a pair over only the top
         fraction f of the wall lifts (_DEPTH_BASE + (1 - _DEPTH_BASE) f) of that. So each pair is made
-        as deep as the remaining height asks for; the echo factor is re-learned from every pair.
+        as deep as the remaining height asks for; the echo factor is re-learned from every pair. The
+        finger crosses from the inside to the outside pass at the height planned before the pair, so it
+        trims what rose more than ``clearance`` above the measured rim.
         """
         cfg, st = self.config, self.style
         rho = cfg.finger.radius
@@ -383,6 +385,11 @@ class BowlExpert:
                 yield _Move(ri, zc, st.speed)
                 yield _Pause(st.pause_s * 0.5)
                 yield _Move(ri, m.height - frac * (m.height - zf), st.speed)
+                # up and across at the height planned from the rim measured before the pair: what the
+                # inside pass raised more than ``clearance`` above it is swept off (a trim), which keeps
+                # each pair's lift small near the goal (sweeps: crossing 15 mm higher instead, 22/24 on
+                # goal and heights 68-75 mm; this way 40/40, 70.2 +- 1.2 mm) at the cost of a rare cut
+                # ring that slumps (2 of 40 in the simulator; labelled failure by ground truth)
                 yield _Move(ri, zc, st.speed)
             self.phases.append("outside")
             ro = max(R, m.outer_diameter / 2 - st.draw_in) + rho
