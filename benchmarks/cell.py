@@ -46,7 +46,7 @@ def _cell_loop(task: str, mass: float, seconds: float, dt: float, progress: bool
     from ropotter_core.cell import Cell, CellConfig, ClayConfig, bowl_trajectory
 
     cfg = CellConfig(clay=ClayConfig(mass_kg=mass))
-    traj = bowl_trajectory(task, cfg.clay, cfg.finger, duration=seconds)
+    traj = bowl_trajectory(task, cfg.clay, cfg.finger, duration=max(seconds, 20.0))  # shorter: its start
     n_ticks = int(round(seconds / dt))
     poses = [traj(i * dt) for i in range(n_ticks + 1)]
     cell = Cell(cfg)
