@@ -1,6 +1,6 @@
 """`ropotter bench record`: recording cost per tick, storage rate, and headless replay speed.
 
-Ours: ``Recorder`` into the ReplayBuffer zarr layout (zstd data, blosc-zstd bit-shuffled frames, one
+Ours: ``Recorder`` into the ReplayBuffer zarr layout (zstd data, blosc-lz4 byte-shuffled frames, one
 flush per second to staging, commit by rename). References, on the same ticks in the same run:
 
 * ``npz``: a plain ``numpy.savez`` dump of the same arrays at the end (no crash safety, one file);
@@ -13,7 +13,11 @@ writer thread's compression overlaps it; ``commit_ms`` is the ``stop`` (moving s
 Ticks carry real sizes: 1,024-point observations every 8 ticks, and with frames two 320x240 RGB-D
 frames per tick taken from the simulated cell (so the compression sees real depth noise and colour).
 ``replay_realtime_factor`` replays a short session recorded by ``Session`` + ``Recorder`` with raw
-frames (perception + RoPotter-Mesh, nothing re-rendered): session seconds per wall second.
+frames (perception + RoPotter-Mesh, nothing re-rendered): session seconds per wall second. Side by
+side on the same store: ``replay_realtime_factor_zarr_reader`` reads the frames through zarr (the
+session-1 reader), and the ``replay_*_ms`` entries split one pass into its parts, each timed alone
+(frame decoding, perception per frame, the estimator per observation), which bound what replay
+can reach on one core: ``replay_ceiling_realtime_factor``.
 """
 
 from __future__ import annotations
@@ -113,12 +117,13 @@ def _zarr_default(path: Path, arrays: dict[str, np.ndarray], tick_of: dict[str, 
     return work, int(sum(f.stat().st_size for f in path.rglob("*") if f.is_file()))
 
 
-def _replay_factor(tmp: Path, seconds: float) -> tuple[float, float, float, bool]:
+def _replay_factor(tmp: Path, seconds: float) -> dict:
+    from ropotter_core.data import replay as rp
     from ropotter_core.data.recorder import Recorder
-    from ropotter_core.data.replay import replay_episode
     from ropotter_core.data.store import EpisodeStore
     from ropotter_core.demos.expert import BowlExpert, ExpertConfig
-    from ropotter_core.session import Session, SessionConfig
+    from ropotter_core.perception import Perception, PerceptionConfig
+    from ropotter_core.session import MeshTracker, Session, SessionConfig
 
     p = tmp / "session.zarr"
     rec = Recorder(p, frames=True, force=True)
@@ -129,8 +134,38 @@ def _replay_factor(tmp: Path, seconds: float) -> tuple[float, float, float, bool
     s.run(seconds=seconds)
     live = time.perf_counter() - t0
     rec.stop()
-    r = replay_episode(EpisodeStore.open(p), 0)
-    return r.realtime_factor, r.session_s / live, r.wall_s / max(r.n_frames, 1) * 1e3, r.identical
+    out: dict = {}
+    r = rp.replay_episode(EpisodeStore.open(p), 0)
+    out["replay_realtime_factor"] = r.realtime_factor
+    out["live_session_realtime_factor"] = r.session_s / live  # the same session rendered + perceived live
+    out["replay_speedup_vs_live"] = r.realtime_factor * live / r.session_s
+    out["replay_ms_per_frame"] = r.wall_s / max(r.n_frames, 1) * 1e3
+    out["replay_identical"] = r.identical
+    ref_store = EpisodeStore.open(p)
+    ref_store.direct_reads = False  # every frame read through zarr, as the session-1 reader did
+    ref = rp.replay_episode(ref_store, 0)
+    out["replay_realtime_factor_zarr_reader"] = ref.realtime_factor
+    out["replay_speedup_vs_zarr_reader"] = r.realtime_factor / ref.realtime_factor
+    # one pass split into its parts, each timed alone
+    st = EpisodeStore.open(p)
+    t0 = time.perf_counter()
+    frames = list(rp._frame_stream(st, 0))
+    t_dec = time.perf_counter() - t0
+    perc = Perception(PerceptionConfig(finger=s.finger))
+    t0 = time.perf_counter()
+    obs = [o for o in (perc.process(fr, pose).observation for _, _, fr, pose in frames) if o is not None]
+    t_perc = time.perf_counter() - t0
+    mesh = MeshTracker(s.finger)
+    t0 = time.perf_counter()
+    for o in obs:
+        mesh.update(o)
+    t_est = time.perf_counter() - t0
+    n = max(len(frames), 1)
+    out["replay_decode_ms_per_frame"] = t_dec / n * 1e3
+    out["replay_perception_ms_per_frame"] = t_perc / n * 1e3
+    out["replay_estimator_ms_per_obs"] = t_est / max(len(obs), 1) * 1e3
+    out["replay_ceiling_realtime_factor"] = r.session_s / (t_perc + t_est)  # decoding overlapped
+    return out
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -159,12 +194,7 @@ def run(args: argparse.Namespace) -> dict:
             res[f"time_ratio_vs_zarr_default_{tag}"] = work / zd_s
         res["record_ms_per_tick"] = res["record_ms_per_tick_no_frames"]
         res["bytes_per_s"] = res["bytes_per_s_no_frames"]
-        rf, live_factor, ms_frame, identical = _replay_factor(tmp, args.replay_seconds)
-        res["replay_realtime_factor"] = rf
-        res["live_session_realtime_factor"] = live_factor  # the same session rendered + perceived live
-        res["replay_speedup_vs_live"] = rf / live_factor if live_factor > 0 else None
-        res["replay_ms_per_frame"] = ms_frame
-        res["replay_identical"] = identical
+        res.update(_replay_factor(tmp, args.replay_seconds))
         res["targets"] = {"record_ms_per_tick": 2.0, "replay_realtime_factor": 20.0}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -109,6 +109,7 @@ class EpisodeStore:
         self.root = root
         self.writable = writable
         self.repair_notes: list[str] = []  # what opening for writing repaired or recovered
+        self.direct_reads = True  # decode frame chunk files directly (False: everything through zarr)
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -307,6 +308,8 @@ class EpisodeStore:
 
     def _read_rows(self, key: str, start: int, stop: int | None) -> np.ndarray:
         """Rows ``start:stop`` of ``key`` (decoding chunk files directly where ``_direct_layout`` allows)."""
+        if not self.direct_reads:
+            return self._read(key, slice(start, stop))
         direct = getattr(self, "_direct", None)
         if direct is None or self.writable:  # a writable store changes under us: look again every time
             direct = self._direct = {}
