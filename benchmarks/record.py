@@ -17,7 +17,8 @@ frames (perception + RoPotter-Mesh, nothing re-rendered): session seconds per wa
 side on the same store: ``replay_realtime_factor_zarr_reader`` reads the frames through zarr (the
 session-1 reader), and the ``replay_*_ms`` entries split one pass into its parts, each timed alone
 (frame decoding, perception per frame, the estimator per observation), which bound what replay
-can reach on one core: ``replay_ceiling_realtime_factor``.
+can reach on one core: ``replay_ceiling_realtime_factor``. ``replay_realtime_factor_observations``
+replays the same episode's recorded observations through the estimator only (no perception).
 """
 
 from __future__ import annotations
@@ -141,6 +142,8 @@ def _replay_factor(tmp: Path, seconds: float) -> dict:
     out["replay_speedup_vs_live"] = r.realtime_factor * live / r.session_s
     out["replay_ms_per_frame"] = r.wall_s / max(r.n_frames, 1) * 1e3
     out["replay_identical"] = r.identical
+    ro = rp.replay_episode(EpisodeStore.open(p), 0, frames=False)
+    out["replay_realtime_factor_observations"] = ro.realtime_factor  # recorded clouds -> estimator only
     ref_store = EpisodeStore.open(p)
     ref_store.direct_reads = False  # every frame read through zarr, as the session-1 reader did
     ref = rp.replay_episode(ref_store, 0)

@@ -70,6 +70,11 @@ def test_replay_cli_json_and_observation_mode(recorded, tmp_path, capsys):
     shutil.rmtree(tmp_path / "noframes.zarr" / "frames" / "episode_0")
     r = replay_episode(EpisodeStore.open(tmp_path / "noframes.zarr"), 0)
     assert r.mode == "observations" and r.identical, r.diffs
+    # and one with frames, asked to: the same observation-mode result
+    assert main(["replay", str(recorded), "--episode", "0", "--observations", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["mode"] == "observations" and out["identical"] and out["n_frames"] == 0
+    assert out["diffs"] == r.diffs
 
 
 def test_committed_session_replays_without_drift():

@@ -13,6 +13,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episode", type=int, default=None, help="episode index (default: all)")
     p.add_argument("--policy", default=None, help="a policy checkpoint to run on every replayed observation")
     p.add_argument("--no-estimator", action="store_true", help="perception only")
+    p.add_argument("--observations", action="store_true",
+                   help="replay the recorded observations (estimator, policy) even where raw frames were recorded")
     p.add_argument("--workers", type=int, default=2, help="processes for several episodes (default 2)")
     p.add_argument("--json", action="store_true")
 
@@ -29,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     eps = [args.episode] if args.episode is not None else None
     reports = replay_store(args.session, eps, args.policy, not args.no_estimator, args.workers,
-                           progress=not args.json and eps is None)
+                           progress=not args.json and eps is None, frames=not args.observations)
     ok = all(r["identical"] for r in reports)
     res = reports[0] if len(reports) == 1 else {
         "episodes": reports, "identical": ok,

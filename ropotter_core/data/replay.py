@@ -137,9 +137,13 @@ def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
 
 def replay_episode(
     store: EpisodeStore, k: int = 0, policy: Any = None, estimator: bool = True, finger: Any = None,
-    progress: bool = False,
+    progress: bool = False, frames: bool = True,
 ) -> ReplayReport:
-    """Replay episode ``k`` of ``store`` headless and deterministically; see the module docstring."""
+    """Replay episode ``k`` of ``store`` headless and deterministically; see the module docstring.
+
+    ``frames`` False replays the recorded observations (estimator and policy only) even where raw
+    frames were recorded.
+    """
     from ropotter_core.perception import Perception, PerceptionConfig
     from ropotter_core.session import MeshTracker
     from ropotter_core.types import FingerGeometry
@@ -153,7 +157,7 @@ def replay_episode(
     if hasattr(policy, "reset"):
         policy.reset()
     cams = store.frame_cameras(k)
-    mode = "frames" if cams else "observations"
+    mode = "frames" if cams and frames else "observations"
     replayed: list[dict[str, np.ndarray]] = []
     obs_ticks: list[int] = []
     angle_diff = 0.0
@@ -245,24 +249,25 @@ def _angle_diff(angle: float | None, ticks: dict[str, np.ndarray], tick: int) ->
 
 
 def _replay_one(args: tuple) -> dict:
-    path, k, policy_path, estimator = args
+    path, k, policy_path, estimator, frames = args
     policy = None
     if policy_path:
         from ropotter_core.policy.inference import DiffusionPolicy
 
         policy = DiffusionPolicy.from_checkpoint(policy_path, seed=0)
-    return replay_episode(EpisodeStore.open(path, "r"), k, policy=policy, estimator=estimator).as_dict()
+    return replay_episode(EpisodeStore.open(path, "r"), k, policy=policy, estimator=estimator,
+                          frames=frames).as_dict()
 
 
 def replay_store(path, episodes: list[int] | None = None, policy_path: str | None = None, estimator: bool = True,
-                 workers: int = 1, progress: bool = False) -> list[dict]:
+                 workers: int = 1, progress: bool = False, frames: bool = True) -> list[dict]:
     """Replay several episodes, one process per episode at a time on ``workers`` cores (episodes are
     independent: each starts from a fresh perception and estimator, so the results do not depend on it)."""
     store = EpisodeStore.open(path, "r")
     eps = list(range(store.n_episodes)) if episodes is None else list(episodes)
     for k in eps:
         store.episode(k)  # ValueError before any work for an index out of range
-    jobs = [(str(path), k, policy_path, estimator) for k in eps]
+    jobs = [(str(path), k, policy_path, estimator, frames) for k in eps]
     bar = None
     if progress:
         from tqdm import tqdm
