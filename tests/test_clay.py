@@ -122,7 +122,16 @@ def _pose(r, az, h, tilt, tdir) -> Pose:
 @given(path=finger_paths, mass=st.floats(0.25, 0.35), seed=st.integers(0, 5))
 # found by hypothesis on a fresh machine: a finger spanning the whole lump, pushed in along the floor;
 # the squeezed clay used to be dumped into the top slice across the finger
-@example(path=[(0, 0, 0, 0, 0), (0, 0, 0.03125, 0, 0), (0.046875, 0, 0, 0, 0), (0.03125, 0, 0, 0, 0)], mass=0.25, seed=0)
+@example(
+    path=[(0, 0, 0, 0, 0), (0, 0, 0.03125, 0, 0), (0.046875, 0, 0, 0, 0), (0.03125, 0, 0, 0, 0)],
+    mass=0.25,
+    seed=0,
+)
+# found with more examples (session 2): a tilted finger sweeping most of the lump; a ring left across the
+# finger was extended to the finger's far side, which made clay from nothing (+2.9 % volume)
+@example(
+    path=[(0, 0, 0, 0, 0), (0.015625, 0, 0.00390625, 0.5, 0), (0.046875, 1.0, 0, 0, 0)], mass=0.25, seed=0
+)
 def test_volume_conserved_and_nothing_left_in_the_finger(path, mass, seed):
     m = ClayModel(ClayConfig(mass_kg=mass), 0.15, seed=seed)
     v0 = m.volume()

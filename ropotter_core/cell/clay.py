@@ -806,9 +806,11 @@ class ClayModel:
             grow = min(V - take, max(fa[k] - hi[k], 0.0))
             hi[k] += grow
             return V - take - grow
-        if finger_in and fb[k] > lo[k]:  # finger inside and overlapping: only outward is safe
-            grow = min(V, max(S_wheel - max(hi[k], fb[k]), 0.0))
-            hi[k] = max(hi[k], fb[k]) + grow if grow > 0 else hi[k]
+        if finger_in and fb[k] > lo[k]:  # finger inside and overlapping: only outward is safe,
+            if hi[k] <= fb[k]:  # and only if the outer face is past the finger (else it grows into it)
+                return V
+            grow = min(V, max(S_wheel - hi[k], 0.0))
+            hi[k] += grow
             return V - grow
         take = 0.0 if finger_in else min(V / 2, lo[k])
         lo[k] -= take
