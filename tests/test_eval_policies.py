@@ -54,7 +54,7 @@ def test_report_with_a_missing_checkpoint_and_resume(setup, tmp_path, capsys):
     assert main(argv) == 0
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert s["clip"] == "computed" and s["clip_weights"] == str(setup["clip"])
-    assert s["sweep"] == {"jobs": 2, "ran": 2, "reused": 0, "failed": {}}
+    assert s["sweep"] == {"jobs": 2, "ran": 2, "reused": 0, "failed": {}, "not_run": 0}
     # the mesh policy has no checkpoint: said so, and the other two cells are complete
     assert any("RoPotter-Mesh wide" in p and "no checkpoint" in p for p in s["problems"])
     assert s["cells"]["mesh_wide_300g"]["n"] == 0
@@ -82,6 +82,11 @@ def test_report_with_a_missing_checkpoint_and_resume(setup, tmp_path, capsys):
     assert main([*argv, "--resume"]) == 0
     s2 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert s2["sweep"]["ran"] == 0 and s2["sweep"]["reused"] == 2
+    # a report of what is finished while more seeds are asked for: nothing runs, the gap is said
+    assert main([*argv, "--resume", "--report-only", "--n", "2"]) == 0
+    s3 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert s3["sweep"]["ran"] == 0 and s3["sweep"]["not_run"] == 2
+    assert any("2 of 4 rollouts not run" in p and "dp3_wide_300g_s1" in p for p in s3["problems"])
     assert s2["cells"]["dp3_wide_300g"]["bcd_median_mm"] == s["cells"]["dp3_wide_300g"]["bcd_median_mm"]
 
 
@@ -133,3 +138,19 @@ def test_mesh_table_rows_go_into_the_report(tmp_path):
     assert md.count("\n") == 5 and "Mesh [Proposed]" in md
     again = run_mesh_table(20.0, ("wide",), tmp_path, resume=True, quick=True)  # cached for --resume
     assert again["table"] == json.loads(json.dumps(res["table"]))
+
+
+def test_mesh_table_from_a_saved_eval_mesh_json(tmp_path):
+    from ropotter_core.eval.report import mesh_table_md
+    from ropotter_core.eval.suite import mesh_table_from_json
+
+    rows = {"Reference CS [Observed]": {"cs_mm": 0.0, "fp_mm": 0.9, "gt_mm": 1.2},
+            "Mesh [Proposed]": {"cs_mm": 1.1, "fp_mm": 1.0, "gt_mm": 1.3}}
+    f = tmp_path / "mesh.json"
+    f.write_text("progress line\n" + json.dumps({"source": "cell", **rows, "meets_targets": True}))
+    m = mesh_table_from_json(f)
+    assert m["table"] == rows and str(f) in m["source"]
+    assert "| Mesh [Proposed] | 1.10 | 1.00 | 1.30 |" in mesh_table_md(m)
+    f.write_text(json.dumps({"source": "cell"}))
+    assert "no Table I rows" in mesh_table_from_json(f)["error"]
+    assert "error" in mesh_table_from_json(tmp_path / "none.json")

@@ -64,6 +64,8 @@ def _add_policies(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="rollout processes")
     p.add_argument("--out", default=None, help="report folder (default reports/<date>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out (finished rollouts are kept)")
+    p.add_argument("--report-only", action="store_true",
+                   help="with --resume: report the finished rollouts in --out, run none (missing ones are listed)")
     p.add_argument("--clip-weights", default=None, help="open_clip weights (folder or file); env ROPOTTER_CLIP_WEIGHTS")
     p.add_argument("--clip-model", default=None, help="architecture for a weights file (default ViT-B-32)")
     p.add_argument("--clip-variant", default="scalar_rgb", choices=("scalar_rgb", "llvm_ad_rgb"), help="mitsuba variant")
@@ -71,6 +73,8 @@ def _add_policies(p: argparse.ArgumentParser) -> None:
     p.add_argument("--render-spp", type=int, default=16, help="mitsuba samples per pixel")
     p.add_argument("--mesh-table", default="full", choices=("full", "quick", "none"), help="Table I in the report")
     p.add_argument("--mesh-duration", type=float, default=60.0, help="seconds per Table I session")
+    p.add_argument("--mesh-table-json", default=None, metavar="PATH",
+                   help="take Table I from a saved `ropotter eval mesh --json` output instead of running it")
     p.add_argument("--made-with", action="append", default=[], metavar="CMD",
                    help="a command that made the inputs (e.g. the `ropotter demos` line), listed in the report")
     p.add_argument("--no-progress", action="store_true")
@@ -90,7 +94,7 @@ def _policies_command(args: argparse.Namespace, out) -> str:
     if args.measured_latency:
         parts += ["--measured-latency"]
     for flag in ("methods", "tasks", "masses", "n", "seconds", "latency_ms", "seed", "workers", "clip_weights",
-                 "clip_model",
+                 "clip_model", "mesh_table_json",
                  "clip_variant", "render_size", "render_spp", "mesh_table", "mesh_duration"):
         v = getattr(args, flag)
         if v is not None:
@@ -130,10 +134,12 @@ def _run_policies(args: argparse.Namespace) -> dict:
     cfg = PolicyEvalConfig(out=out, checkpoints=ck, demos=demos, methods=methods, tasks=tasks, masses_kg=masses,
                            n=args.n, seconds=args.seconds, seed=args.seed, workers=args.workers, resume=args.resume,
                            latency_ms=None if args.measured_latency else args.latency_ms,
+                           run_missing=not args.report_only,
                            progress=not args.no_progress)
     commands = [_policies_command(args, out)]
     return run_policies_report(cfg, commands, clip_weights=args.clip_weights, clip_model=args.clip_model,
-                               mesh=args.mesh_table, mesh_duration=args.mesh_duration,
+                               mesh=f"json:{args.mesh_table_json}" if args.mesh_table_json else args.mesh_table,
+                               mesh_duration=args.mesh_duration,
                                render_cfg=RenderConfig(variant=args.clip_variant, width=args.render_size,
                                                         height=args.render_size, spp=args.render_spp),
                                made_with=tuple(args.made_with))

@@ -47,6 +47,7 @@ class PolicyEvalConfig:
     seed: int = 0
     workers: int = 2
     resume: bool = False
+    run_missing: bool = True  # False: report the finished rollouts only, run none
     tol_mm: float = 5.0
     progress: bool = True
 
@@ -105,6 +106,11 @@ def train_command(path: Path, encoder: str, data: str | None, tc: dict, pc: dict
             parts += [f"--{k.replace('_', '-')}", str(tc[k])]
     if pc.get("down_dims"):
         parts += ["--down-dims", ",".join(str(d) for d in pc["down_dims"])]
+    for k in ("horizon", "n_action_steps", "n_obs_steps"):
+        if pc.get(k) is not None:
+            parts += [f"--{k.replace('_', '-')}", str(pc[k])]
+    if tc.get("export_fp16"):
+        parts += ["--export-fp16"]
     return " ".join(shlex.quote(x) for x in parts)
 
 
@@ -298,9 +304,12 @@ def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
     seconds = task_seconds(cfg, demos)
     jobs = plan_jobs(cfg, usable, seconds)
     sweep = run_sweep(jobs, cfg.out / "rollouts", "ropotter_core.eval.policy_eval:rollout_job", workers=cfg.workers,
-                      resume=cfg.resume, progress=cfg.progress, desc="eval policies")
+                      resume=cfg.resume, progress=cfg.progress, desc="eval policies", run_missing=cfg.run_missing)
     for k, msg in sweep.failed.items():
         problems.append(f"rollout {k} raised {msg}")
+    if sweep.not_run:
+        problems.append(f"{len(sweep.not_run)} of {len(jobs)} rollouts not run (report of the finished ones only): "
+                        f"{', '.join(sweep.not_run)}")
     by_cell: dict[tuple[str, str, float], list[dict]] = {}
     for j in jobs:
         r = sweep.results.get(j["key"])
@@ -328,7 +337,8 @@ def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
                                           for t, d in demos.items()} | {t: e for t, e in demo_err.items()},
         "cells": cells, "reference": reference, "clip": {k: v for k, v in clip_info.items() if k != "reference"},
         "targets": targets(cells, cfg), "problems": problems,
-        "sweep": {"jobs": len(jobs), "ran": len(sweep.ran), "reused": len(sweep.reused), "failed": sweep.failed},
+        "sweep": {"jobs": len(jobs), "ran": len(sweep.ran), "reused": len(sweep.reused), "failed": sweep.failed,
+                  "not_run": len(sweep.not_run)},
         "max_seconds": seconds,
         "observability": {
             "collapse": "the cell's collapse flag at the end of the rollout (the truth the demos' gt_collapsed "

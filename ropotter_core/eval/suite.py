@@ -69,6 +69,22 @@ def run_mesh_table(duration: float, tasks: tuple[str, ...], out: Path, resume: b
     return res
 
 
+def mesh_table_from_json(path: str | Path) -> dict:
+    """Table I from the JSON that `ropotter eval mesh --json [--sessions]` printed (a run made separately,
+    e.g. by the mesh engineer on the final clay model); the report names the file."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text().strip().splitlines()[-1])
+    except (OSError, ValueError, IndexError) as e:
+        return {"error": f"--mesh-table-json {p}: {e}"}
+    table = {k: v for k, v in d.items() if isinstance(v, dict) and "cs_mm" in v}
+    if not table:
+        return {"error": f"--mesh-table-json {p} holds no Table I rows (expected `ropotter eval mesh --json` output)"}
+    sessions = [f"{s['task']} {s['mass_kg'] * 1e3:.0f} g" for s in d.get("sessions", []) if "task" in s]
+    return {"source": f"{d.get('source')} (from {p})", "table": table, "meets_targets": d.get("meets_targets"),
+            "ablations_worse": d.get("ablations_worse"), "sessions_run": sessions or "as in that run", "file": str(p)}
+
+
 def findings(res: dict) -> list[str]:
     """Plain statements from the numbers: targets, mass adaptation, failures (the 'find out why')."""
     out = []
@@ -123,7 +139,11 @@ def run_policies_report(cfg: PolicyEvalConfig, commands: list[str], clip_weights
     if clip is None:
         res["clip"] = clip_status
         res["problems"].append(f"CLIP similarity skipped: {clip_status['reason']}")
-    mesh_res = None if mesh == "none" else run_mesh_table(mesh_duration, cfg.tasks, cfg.out, cfg.resume, mesh == "quick")
+    if mesh.startswith("json:"):
+        mesh_res = mesh_table_from_json(mesh[5:])
+    else:
+        mesh_res = None if mesh == "none" else run_mesh_table(mesh_duration, cfg.tasks, cfg.out, cfg.resume,
+                                                              mesh == "quick")
     if mesh_res and "error" in mesh_res:
         res["problems"].append(f"mesh table failed: {mesh_res['error']}")
     made = [i["train_command"] for i in res["checkpoints"].values() if isinstance(i, dict) and i.get("train_command")]

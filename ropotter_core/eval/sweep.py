@@ -37,6 +37,7 @@ class SweepResult:
     ran: tuple[str, ...]  # keys computed by this call
     reused: tuple[str, ...]  # keys found on disk (resume)
     failed: dict[str, str]  # key -> error message of a job that raised
+    not_run: tuple[str, ...] = ()  # keys left unfinished on purpose (``run_missing=False``)
 
 
 def _resolve(fn: str) -> Callable[[dict], dict]:
@@ -105,8 +106,10 @@ def run_sweep(
     progress: bool = True,
     desc: str = "sweep",
     threads_per_worker: int | None = None,
+    run_missing: bool = True,
 ) -> SweepResult:
-    """Run every job not already finished in ``folder``; ``workers`` processes (1: in this process)."""
+    """Run every job not already finished in ``folder``; ``workers`` processes (1: in this process).
+    ``run_missing=False`` only collects what is finished (a report while the sweep goes on elsewhere)."""
     from tqdm import tqdm
 
     jobs = list(jobs)
@@ -134,6 +137,8 @@ def run_sweep(
             raise SweepError(f"{folder}/{j['key']}.json was made by a different job {got[0]} (now {j}); use another --out")
         done[j["key"]] = got[1]
     todo = [j for j in jobs if j["key"] not in done]
+    if not run_missing:
+        return SweepResult(dict(done), (), tuple(done), {}, tuple(j["key"] for j in todo))
     threads = threads_per_worker or max(1, (os.cpu_count() or 2) // workers)
     failed: dict[str, str] = {}
     ran: list[str] = []
