@@ -28,6 +28,18 @@ def test_info_json(store, capsys):
     assert out["labels"]["failure"] == 1 and out["mass_g_min"] == 300
     assert [e["ticks"] for e in out["episode_list"]] == [40, 30] and out["episode_list"][0]["frames"]
     assert out["frames_bytes"] > 0 and out["size_bytes"] > out["frames_bytes"]
+    # the store says which code recorded it (from a git checkout: its commit)
+    import subprocess
+    from pathlib import Path
+
+    import ropotter_core
+
+    assert out["code_version"].startswith("ropotter 0.1.0")
+    src = Path(ropotter_core.__file__).resolve().parent.parent
+    if (src / ".git").exists():
+        head = subprocess.run(["git", "-C", str(src), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                              text=True).stdout.strip()
+        assert f"git {head}" in out["code_version"]
 
 
 def test_export_writes_ply_readable_by_open3d(store, tmp_path, capsys):

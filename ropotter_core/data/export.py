@@ -40,6 +40,7 @@ def info(store: EpisodeStore) -> dict[str, Any]:
     masses = [r["mass_g"] for r in rows if r["mass_g"] is not None]
     return {
         "path": str(store.path), "schema_version": store.root.attrs.get("schema_version"),
+        "code_version": store.root.attrs.get("code_version"),
         "episodes": store.n_episodes, "ticks": int(ends[-1]) if len(ends) else 0,
         "observations": int(store.obs_episode_ends[-1]) if len(ends) else 0,
         "tasks": tasks, "mass_g_min": min(masses) if masses else None, "mass_g_max": max(masses) if masses else None,

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from ropotter_core.data import schema
+from ropotter_core.provenance import code_version
 
 LAYOUT = "replay_buffer"
 FRAME_CHUNK = 8  # frames per chunk: the recorder hands over whole chunks, so appends never rewrite one
@@ -137,6 +138,7 @@ class EpisodeStore:
             "layout": LAYOUT,
             "created_by": "ropotter_core.data.store",
             "created_at": time.time(),
+            "code_version": code_version(),  # which code recorded it (git commit, +dirty)
             "control_hz": schema.CONTROL_HZ,
             "episodes": [],
             "labels": [],
