@@ -132,6 +132,9 @@ def _pose(r, az, h, tilt, tdir) -> Pose:
 @example(
     path=[(0, 0, 0, 0, 0), (0.015625, 0, 0.00390625, 0.5, 0), (0.046875, 1.0, 0, 0, 0)], mass=0.25, seed=0
 )
+# found with more examples (session 2): a plunge at the centre left clay inside the tip in the upper half
+# of a slice (the sweep was taken at slice centres only; the tip's section grows fast within a slice)
+@example(path=[(0, 0, 0.03125, 0, 0)] * 3 + [(0, 0, 0.010442932942900864, 0, 0)], mass=0.25, seed=0)
 def test_volume_conserved_and_nothing_left_in_the_finger(path, mass, seed):
     m = ClayModel(ClayConfig(mass_kg=mass), 0.15, seed=seed)
     v0 = m.volume()

@@ -19,9 +19,13 @@ radius w(u) = sqrt(rho^2 - (z - c_z(u))^2). Swept around the axis, slice k loses
 
     b_k = max_u (|q(u)| + w(u)),   a_k = max(0, min_u (|q(u)| - w(u))),
 
-over the u where |z_k - c_z(u)| <= rho, and over the sub-poses of the motion (straight-line sub-steps
-of at most ``substep`` metres). A vertical finger has the closed form b = |q| + w_max. Otherwise the
-extrema are sampled in theta, z_k - c_z(u) = -rho sin(theta) (so w = rho cos(theta) is smooth), then
+over the u where |z - c_z(u)| <= rho, over the planes z of the slice's slab [z_k - dz/2, z_k + dz/2]
+(clay anywhere in the slice must clear the finger: on the tip the section changes a lot within one
+slice) and over the sub-poses of the motion (straight-line sub-steps of at most ``substep`` metres).
+A vertical finger has the closed form b = |q| + w_max (w_max at the slab's z nearest the axis' end
+centres). Otherwise the slab is covered by its two faces and its middle plane (the widest section is
+on one of them or within 1 um of the middle), and the extrema are sampled in theta,
+z - c_z(u) = -rho sin(theta) (so w = rho cos(theta) is smooth), then
 refined around the best sample with a parabola: good to ~15 um, covered by ``cut_margin`` (20 um).
 
 Where the displaced clay goes
@@ -370,13 +374,15 @@ def revolve(chain: np.ndarray, n_around: int, area_correct: bool = False) -> tup
     return V, F
 
 
-def _vertical_sweep(rho: float, p0: np.ndarray, p1: np.ndarray, z: np.ndarray):
-    """``finger_sweep`` for a finger whose axis is vertical: the section is one disc, exactly."""
+def _vertical_sweep(rho: float, p0: np.ndarray, p1: np.ndarray, z: np.ndarray, half: float = 0.0):
+    """``finger_sweep`` for a finger whose axis is vertical: the section is one disc, exactly (for a
+    slab z +- half: the widest section in it, the one nearest the axis' end centres)."""
     q = np.hypot(p0[:, 0], p0[:, 1])[:, None]  # (P,1)
     lo = np.minimum(p0[:, 2], p1[:, 2])[:, None]
     hi = np.maximum(p0[:, 2], p1[:, 2])[:, None]
-    dz = np.maximum(lo - z[None, :], 0.0) + np.maximum(z[None, :] - hi, 0.0)  # to the nearer end centre
-    valid = dz <= rho
+    # to the nearer end centre
+    dz = np.maximum(lo - (z[None, :] + half), 0.0) + np.maximum((z[None, :] - half) - hi, 0.0)
+    valid = dz < rho if half > 0 else dz <= rho
     w = np.sqrt(np.maximum(rho * rho - dz * dz, 0.0))
     b = np.where(valid, q + w, -np.inf).max(axis=0)
     a = np.where(valid, np.maximum(q - w, 0.0), np.inf).min(axis=0)
@@ -384,9 +390,16 @@ def _vertical_sweep(rho: float, p0: np.ndarray, p1: np.ndarray, z: np.ndarray):
 
 
 def finger_sweep(
-    finger: FingerGeometry, p0: np.ndarray, p1: np.ndarray, z: np.ndarray, n_samples: int = 9
+    finger: FingerGeometry,
+    p0: np.ndarray,
+    p1: np.ndarray,
+    z: np.ndarray,
+    n_samples: int = 9,
+    half: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Radial interval [a, b] (m) the finger sweeps around the axis in each plane z.
+    """Radial interval [a, b] (m) the finger sweeps around the axis in each plane z (``half`` > 0: in
+    each slab z +- half, which is what a slice of clay must clear; on the tip the section changes a
+    lot within one slice).
 
     ``p0``, ``p1``: (P, 3) capsule axis end points of the sub-poses. Returns a (Z,), b (Z,), touched (Z,)
     (the union over sub-poses; ``a``/``b`` are meaningless where not touched).
@@ -394,7 +407,15 @@ def finger_sweep(
     rho = finger.radius
     d = p1 - p0
     if np.all(np.abs(d[:, :2]) <= 1e-12 * finger.length):
-        return _vertical_sweep(rho, p0, p1, z)
+        return _vertical_sweep(rho, p0, p1, z, half)
+    if half > 0:
+        # a slab's widest section lies on one of its faces or within rho - sqrt(rho^2 - half^2 / 4)
+        # (1 um for 0.5 mm slices) of its middle plane: the union of the three
+        n = len(z)
+        a3, b3, t3 = finger_sweep(finger, p0, p1, np.concatenate([z - half, z, z + half]), n_samples)
+        a3 = np.where(t3, a3, np.inf).reshape(3, n)
+        b3 = np.where(t3, b3, -np.inf).reshape(3, n)
+        return a3.min(axis=0), b3.max(axis=0), t3.reshape(3, n).any(axis=0)
     P0 = p0[:, None, None, :]  # (P,1,1,3)
     D = (p1 - p0)[:, None, None, :]
     zz = z[None, :, None]
@@ -561,7 +582,7 @@ class ClayModel:
         if k1 <= k0:
             return
         z = (np.arange(k0, k1) + 0.5) * self.dz
-        a, b, touched = finger_sweep(finger, p0, p1, z)
+        a, b, touched = finger_sweep(finger, p0, p1, z, half=0.5 * self.dz)
         fa = np.full(self.n_slices, np.inf)
         fb = np.full(self.n_slices, -np.inf)
         m = c.cut_margin

@@ -6,6 +6,9 @@ depth does not compress: all 250 frames would be 12 MB).
 
 Run once before optimising the renderer: ``python3 tests/data/make_cell_golden.py``. The test
 ``tests/test_cell_golden.py`` replays the same session and compares every frame against this file.
+Re-record only after a documented, intended change of what the cell shows (last: session 2 of issue 2,
+the finger's sweep taken over each clay slice's whole thickness; the renderer was checked unchanged by
+recording with the previous renderer on the new clay: the same 250 frames).
 """
 
 from __future__ import annotations
@@ -56,4 +59,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root
     sys.exit(main())
