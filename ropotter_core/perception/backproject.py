@@ -13,6 +13,14 @@ import numpy as np
 from ropotter_core.types import CameraFrame
 
 
+def pixel_rays(K, T: np.ndarray, h: int, w: int) -> np.ndarray:
+    """(3, H*W) float64 rays in W of every pixel (the point at unit depth minus the camera centre),
+    one contiguous row per axis."""
+    v, u = np.mgrid[0:h, 0:w]
+    pc = np.stack([(u.ravel() - K.cx) / K.fx, (v.ravel() - K.cy) / K.fy, np.ones(h * w)], axis=0)
+    return np.ascontiguousarray(np.asarray(T, dtype=np.float64)[:3, :3] @ pc)
+
+
 class RayCache:
     """Per-camera pixel rays in W; a camera whose intrinsics or extrinsics change gets new rays."""
 
@@ -29,9 +37,7 @@ class RayCache:
         hit = self._rays.get(frame.camera_id)
         if hit is not None and hit[0] == key:
             return hit[1]
-        v, u = np.mgrid[0:h, 0:w]
-        pc = np.stack([(u.ravel() - K.cx) / K.fx, (v.ravel() - K.cy) / K.fy, np.ones(h * w)], axis=0)
-        rays = np.ascontiguousarray(T[:3, :3] @ pc)  # (3, H*W): one contiguous row per axis
+        rays = pixel_rays(K, T, h, w)
         if len(self._rays) >= self.max_cameras and frame.camera_id not in self._rays:
             self._rays.pop(next(iter(self._rays)))
         self._rays[frame.camera_id] = (key, rays)

@@ -35,6 +35,21 @@ class CropConfig:
             raise ValueError("crop max_height must be above wheel_clearance")
 
 
+_SEGMENTS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _finger_segment(finger: FingerGeometry, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+    """``finger.segment(pose)``, remembered for the last few poses: both cameras of a tick, and the
+    merge, ask for the same pose, and SciPy's rotation costs more than the whole crop."""
+    key = (finger, pose.position.tobytes(), pose.quat_wxyz.tobytes())
+    hit = _SEGMENTS.get(key)
+    if hit is None:
+        if len(_SEGMENTS) >= 8:
+            _SEGMENTS.clear()  # atomic, so callers in other threads stay safe
+        hit = _SEGMENTS[key] = finger.segment(pose)
+    return hit
+
+
 def clay_mask(
     points: np.ndarray,
     cfg: CropConfig,
@@ -44,17 +59,21 @@ def clay_mask(
 ) -> np.ndarray:
     """Boolean mask of the (N, 3) points in W that are clay. ``exclude`` marks points already known
     not to be (the markers; the pipeline drops marker-coloured points before)."""
-    z = points[:, 2]
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
     keep = (z > cfg.wheel_clearance) & (z < cfg.max_height)
-    keep &= points[:, 0] ** 2 + points[:, 1] ** 2 < cfg.radius**2
+    keep &= x**2 + y**2 < cfg.radius**2
     if exclude is not None:
         keep &= ~exclude
     if finger is not None and finger_pose is not None and keep.any():
-        # exact capsule test only for the points inside the capsule's bounding box
-        a, b = finger.segment(finger_pose)
+        # exact capsule test only for the points inside the capsule's bounding box (per coordinate:
+        # the same comparisons as on the (N, 3) array, without its slow row-wise reduction)
+        a, b = _finger_segment(finger, finger_pose)
         grow = finger.radius + cfg.finger_margin
         lo, hi = np.minimum(a, b) - grow, np.maximum(a, b) + grow
-        idx = np.flatnonzero(keep & np.all((points >= lo) & (points <= hi), axis=1))
+        box = keep & (x >= lo[0]) & (x <= hi[0])
+        box &= (y >= lo[1]) & (y <= hi[1])
+        box &= (z >= lo[2]) & (z <= hi[2])
+        idx = np.flatnonzero(box)
         if len(idx):  # FingerGeometry.contains, reusing the segment computed above
             p = points[idx]
             ab = b - a

@@ -84,6 +84,34 @@ class MarkerDetection:
     n: int
 
 
+def _tables(cfg: MarkerConfig) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """The 5-bit RGB label table and the two channel-pair pre-test tables (read-only)."""
+    c = (np.arange(32, dtype=np.float64) * 8 + 4)[:, None]
+    rgb = np.stack(np.meshgrid(c[:, 0], c[:, 0], c[:, 0], indexing="ij"), axis=-1).reshape(-1, 3)
+    s = rgb.sum(axis=1)
+    chroma = rgb / s[:, None]
+    d2 = ((chroma[:, None, :] - cfg.chromas()[None, :, :]) ** 2).sum(axis=2)
+    best = d2.argmin(axis=1)
+    ok = (s >= cfg.min_brightness) & (d2[np.arange(len(rgb)), best] < cfg.chroma_tol**2)
+    lut = np.where(ok, best + 1, 0).astype(np.uint8)  # 0: no marker, j + 1: marker j
+    # a necessary condition on two adjacent channels (the third free): one 64 kB lookup per pixel
+    # of a whole image, through a uint16 view of its bytes, rules out a grey wheel or terracotta
+    # clay before the full test. Which pair rules out more depends on the scene's colours (a dark
+    # grey passes (r, g) with a large b free, not (g, b)): ``Perception`` picks per camera.
+    cells = (lut != 0).reshape(32, 32, 32)  # [r5, g5, b5]
+    v = np.arange(256) >> 3
+    pairs = {  # byte offset of the pair in a pixel -> table indexed by low | high << 8
+        0: cells.any(axis=2)[v[None, :], v[:, None]].ravel(),  # (r, g)
+        1: cells.any(axis=0)[v[None, :], v[:, None]].ravel(),  # (g, b)
+    }
+    for a in (lut, *pairs.values()):
+        a.setflags(write=False)
+    return lut, pairs
+
+
+_TABLES: dict[tuple, tuple[np.ndarray, dict[int, np.ndarray]]] = {}
+
+
 class MarkerColorTable:
     """Marker label per colour: a 32 x 32 x 32 lookup table over 5-bit RGB, built once per config.
 
@@ -94,14 +122,11 @@ class MarkerColorTable:
 
     def __init__(self, cfg: MarkerConfig) -> None:
         self.names = list(cfg.colors)
-        c = (np.arange(32, dtype=np.float64) * 8 + 4)[:, None]
-        rgb = np.stack(np.meshgrid(c[:, 0], c[:, 0], c[:, 0], indexing="ij"), axis=-1).reshape(-1, 3)
-        s = rgb.sum(axis=1)
-        chroma = rgb / s[:, None]
-        d2 = ((chroma[:, None, :] - cfg.chromas()[None, :, :]) ** 2).sum(axis=2)
-        best = d2.argmin(axis=1)
-        ok = (s >= cfg.min_brightness) & (d2[np.arange(len(rgb)), best] < cfg.chroma_tol**2)
-        self.lut = np.where(ok, best + 1, 0).astype(np.uint8)  # 0: no marker, j + 1: marker j
+        key = (tuple(cfg.colors.items()), cfg.chroma_tol, cfg.min_brightness)
+        hit = _TABLES.get(key)
+        if hit is None:  # built once per colour setting in a process (a replay opens one per episode)
+            hit = _TABLES[key] = _tables(cfg)
+        self.lut, self.pair_luts = hit
 
     def labels(self, colors: np.ndarray) -> np.ndarray:
         """(N,) labels of (N, 3) uint8 colours (any shape (..., 3) works): 0 none, j + 1 marker j."""
@@ -112,6 +137,21 @@ class MarkerColorTable:
         code |= (c[..., 1] >> 3).astype(np.uint16) << 5
         code |= c[..., 2] >> 3
         return self.lut[code]
+
+    def maybe(self, color: np.ndarray, offset: int = 1) -> np.ndarray | None:
+        """(H * W,) bool: pixels of a C-contiguous (H, W, 3) uint8 image that may have a marker label
+        (a superset of ``labels(...) != 0``) by the channel pair at byte ``offset`` (0: r, g; 1: g, b),
+        or None for other images (then every pixel must be tested)."""
+        from ropotter_core.perception.pixels import pair_view
+
+        if color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3 or not color.flags.c_contiguous:
+            return None
+        return np.take(self.pair_luts[offset], pair_view(color, offset))
+
+    def best_pair(self, color: np.ndarray) -> int:
+        """The pair offset that leaves the fewest candidates in this image (for a camera's frames)."""
+        counts = {o: np.count_nonzero(self.maybe(color, o)) for o in self.pair_luts}
+        return min(counts, key=counts.__getitem__)
 
 
 def marker_masks(
@@ -131,14 +171,26 @@ def detect_markers(
     return centroids({name: points[m] for name, m in masks.items()}, cfg)
 
 
+def _median_xy(p: np.ndarray) -> np.ndarray:
+    """``np.median(p[:, :2], axis=0)`` for finite points, without its generic overhead: the middle
+    order statistic, or the mean of the two middle ones, exactly as NumPy forms it."""
+    n = len(p)
+    h = n // 2
+    if n % 2:
+        return np.partition(p[:, :2], h, axis=0)[h]
+    part = np.partition(p[:, :2], (h - 1, h), axis=0)
+    return (part[h - 1] + part[h]) / 2
+
+
 def centroids(marker_points: dict[str, np.ndarray], cfg: MarkerConfig) -> dict[str, MarkerDetection]:
     """Robust centroids from each marker's (K, 3) candidate points (fewer than ``min_points``: unseen)."""
     out: dict[str, MarkerDetection] = {}
     for name, p in marker_points.items():
         if len(p) < cfg.min_points:
             continue
-        med = np.median(p[:, :2], axis=0)
-        close = np.sum((p[:, :2] - med) ** 2, axis=1) < cfg.cluster_radius**2
+        med = _median_xy(p)
+        dx, dy = p[:, 0] - med[0], p[:, 1] - med[1]
+        close = dx**2 + dy**2 < cfg.cluster_radius**2
         if close.sum() < cfg.min_points:
             continue
         q = p[close]

@@ -32,6 +32,7 @@ from ropotter_core.perception.markers import (
     WheelAngleTracker,
     centroids,
 )
+from ropotter_core.perception.pixels import CameraPixels, camera_key, camera_pixels
 from ropotter_core.perception.revolution import Revolution, RevolutionConfig, RevolutionMerger
 from ropotter_core.types import CameraFrame, FingerGeometry, Observation, Pose
 
@@ -71,6 +72,15 @@ class FrameResult:
 _EMPTY = np.empty((0, 3))
 
 
+def _xyz(rx: np.ndarray, ry: np.ndarray, o: np.ndarray, idx: np.ndarray, d: np.ndarray, zw: np.ndarray) -> np.ndarray:
+    """(N, 3) points at depths ``d`` (float32) along rays ``idx`` with heights ``zw``, as RayCache.xyz."""
+    pts = np.empty((len(idx), 3))
+    pts[:, 0] = rx[idx] * d + o[0]
+    pts[:, 1] = ry[idx] * d + o[1]
+    pts[:, 2] = zw
+    return pts
+
+
 class Perception:
     """Marker tracking, cropping, de-rotation and the revolution merge, for a stream of frames.
 
@@ -82,6 +92,10 @@ class Perception:
     def __init__(self, config: PerceptionConfig | None = None) -> None:
         self.config = config or PerceptionConfig()
         self._rays = RayCache()
+        self._cameras: dict[str, CameraPixels] = {}
+        c = self.config  # the crop's bounds and the marker colours shape the cached windows
+        self._plan_extra = repr((c.crop.radius, self._z_bounds(), sorted(c.markers.colors.items()),
+                                 c.markers.chroma_tol, c.markers.min_brightness)).encode()
         self._colors = MarkerColorTable(self.config.markers)
         self.reset()
 
@@ -127,8 +141,68 @@ class Perception:
         clay = points[(z > lo) & (z < hi) & (lab == 0)]
         return clay, markers
 
+    def _camera(self, frame: CameraFrame) -> CameraPixels:
+        """The camera's rays and clay windows, rebuilt only when its calibration or scale changes."""
+        key = camera_key(frame, self._plan_extra)
+        hit = self._cameras.get(frame.camera_id)
+        if hit is not None and hit.key == key:
+            return hit
+        _, lo, hi = self._z_bounds()
+        cam = camera_pixels(frame, key, self.config.crop.radius, lo, hi, self._colors.best_pair)
+        if len(self._cameras) >= 8:
+            self._cameras.clear()
+        self._cameras[frame.camera_id] = cam
+        return cam
+
     def _split_frame(self, frame: CameraFrame) -> tuple[np.ndarray, dict[str, np.ndarray], int]:
-        """The same from a depth image, making x, y only for the pixels that can matter."""
+        """The same from a depth image: uint16 depth and uint8 colour (every camera of ours) take the
+        fast path, anything else the dense one; both give bit-identical points in the same order.
+
+        Fast path: clay from the camera's clay pixels (``pixels.ClayPixels``: a raw-depth window per
+        pixel that can see the crop's cylinder), markers from the pixels a two-channel colour lookup
+        does not rule out; heights, labels and x, y are then computed, with the same float32 and
+        float64 operations as the dense path, only for those pixels, in ascending pixel order.
+        """
+        depth, color = frame.depth, frame.color
+        if not (depth.dtype == np.uint16 and color.dtype == np.uint8 and depth.flags.c_contiguous
+                and color.flags.c_contiguous):
+            return self._split_frame_dense(frame)
+        plan = self._camera(frame)
+        maybe = self._colors.maybe(color, plan.pair)
+        mh, lo, hi = self._z_bounds()
+        raw = depth.ravel()
+        col = color.reshape(-1, 3)
+        # markers: marker-coloured returns near the wheel plane
+        cand = np.flatnonzero(maybe)
+        k = raw[cand]
+        d = k.astype(np.float32)
+        d *= plan.scale32
+        zw = plan.rz32[cand] * d
+        zw += plan.oz32
+        ok = (k != 0) & (np.abs(zw) < mh)
+        cand, d, zw = cand[ok], d[ok], zw[ok]
+        lab = self._colors.labels(np.take(col, cand, axis=0))
+        markers = {}
+        for j, name in enumerate(self._colors.names):
+            sel = lab == j + 1
+            markers[name] = _xyz(plan.rays[0], plan.rays[1], plan.origin, cand[sel], d[sel], zw[sel])
+        # clay: returns inside their pixel's window, then the exact height window, not marker-coloured
+        px = plan.clay.select(raw)
+        d = raw[px].astype(np.float32)
+        d *= plan.scale32
+        zw = plan.rz32[px] * d
+        zw += plan.oz32
+        ok = (zw > lo) & (zw < hi)
+        m = maybe[px]
+        if m.any():  # the few that may be marker-coloured get the full colour test
+            mi = np.flatnonzero(m & ok)
+            ok[mi[self._colors.labels(np.take(col, px[mi], axis=0)) != 0]] = False
+        px, d, zw = px[ok], d[ok], zw[ok]
+        clay = _xyz(plan.rays[0], plan.rays[1], plan.origin, px, d, zw)
+        return clay, markers, int(np.count_nonzero(raw))
+
+    def _split_frame_dense(self, frame: CameraFrame) -> tuple[np.ndarray, dict[str, np.ndarray], int]:
+        """Every pixel's height, then x, y only for the pixels selected (the reference path)."""
         mh, lo, hi = self._z_bounds()
         d, zw, valid = self._rays.image_heights(frame)
         col = frame.color.reshape(-1, 3)
