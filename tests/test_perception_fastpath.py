@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from ropotter_core.perception import Perception, PerceptionConfig
 from ropotter_core.perception.backproject import pixel_rays
-from ropotter_core.perception.crop import CropConfig, clay_mask
+from ropotter_core.perception.crop import CropConfig
 from ropotter_core.perception.markers import MarkerColorTable, MarkerConfig
 from ropotter_core.perception.pixels import clay_windows, pair_view
 from ropotter_core.types import CameraFrame, CameraIntrinsics, Pose
@@ -61,12 +61,9 @@ def _on_thresholds(fr: CameraFrame, rng: np.random.Generator, cfg: PerceptionCon
 
 
 def _assert_same_split(perc: Perception, fr: CameraFrame, pose: Pose | None) -> int:
-    clay, markers, n = perc._split_frame(fr)
-    clay_d, markers_d, n_d = perc._split_frame_dense(fr)
-    cfg = perc.config
-    got = clay[clay_mask(clay, cfg.crop, cfg.finger, pose)]
-    want = clay_d[clay_mask(clay_d, cfg.crop, cfg.finger, pose)]
-    assert n == n_d and got.tobytes() == want.tobytes()
+    got, markers, n = perc._split_frame(fr, pose)
+    want, markers_d, n_d = perc._split_frame_dense(fr, pose)
+    assert n == n_d and got.shape == want.shape and got.tobytes() == want.tobytes()
     assert markers.keys() == markers_d.keys()
     for k in markers:
         assert markers[k].tobytes() == markers_d[k].tobytes(), k

@@ -59,14 +59,27 @@ def clay_mask(
 ) -> np.ndarray:
     """Boolean mask of the (N, 3) points in W that are clay. ``exclude`` marks points already known
     not to be (the markers; the pipeline drops marker-coloured points before)."""
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    return clay_mask_xyz(points[:, 0], points[:, 1], points[:, 2], cfg, finger, finger_pose, exclude)
+
+
+def clay_mask_xyz(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    cfg: CropConfig,
+    finger: FingerGeometry | None = None,
+    finger_pose: Pose | None = None,
+    exclude: np.ndarray | None = None,
+) -> np.ndarray:
+    """``clay_mask`` on the coordinates as three (N,) arrays (what the pipeline holds before it
+    builds the cloud): the same comparisons per coordinate, without an (N, 3) array's row-wise
+    reductions."""
     keep = (z > cfg.wheel_clearance) & (z < cfg.max_height)
     keep &= x**2 + y**2 < cfg.radius**2
     if exclude is not None:
         keep &= ~exclude
     if finger is not None and finger_pose is not None and keep.any():
-        # exact capsule test only for the points inside the capsule's bounding box (per coordinate:
-        # the same comparisons as on the (N, 3) array, without its slow row-wise reduction)
+        # exact capsule test only for the points inside the capsule's bounding box
         a, b = _finger_segment(finger, finger_pose)
         grow = finger.radius + cfg.finger_margin
         lo, hi = np.minimum(a, b) - grow, np.maximum(a, b) + grow
@@ -75,10 +88,14 @@ def clay_mask(
         box &= (z >= lo[2]) & (z <= hi[2])
         idx = np.flatnonzero(box)
         if len(idx):  # FingerGeometry.contains, reusing the segment computed above
-            p = points[idx]
+            px, py, pz = x[idx], y[idx], z[idx]
+            p = np.empty((len(idx), 3))
+            p[:, 0], p[:, 1], p[:, 2] = px, py, pz
             ab = b - a
             s = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
-            inside = np.linalg.norm(p - (a + s[:, None] * ab), axis=1) < grow
+            # |p - (a + s ab)| per coordinate: the same sums in the same order as np.linalg.norm
+            dx, dy, dz = px - (a[0] + s * ab[0]), py - (a[1] + s * ab[1]), pz - (a[2] + s * ab[2])
+            inside = np.sqrt((dx**2 + dy**2) + dz**2) < grow
             keep[idx[inside]] = False
     return keep
 
@@ -94,7 +111,7 @@ def inside_revolved_finger(
     100 mm long, the union's boundary is exact to 0.1 mm). Clay cannot be there once the finger has
     passed, so merged points inside are stale views from before the finger carved them.
     """
-    a, b = finger.segment(finger_pose)
+    a, b = _finger_segment(finger, finger_pose)
     s = np.linspace(0.0, 1.0, n_samples)[:, None]
     axis = a + s * (b - a)
     centres = np.column_stack([np.hypot(axis[:, 0], axis[:, 1]), axis[:, 2]])
@@ -103,6 +120,11 @@ def inside_revolved_finger(
     lo, hi = centres.min(axis=0) - grow, centres.max(axis=0) + grow
     cand = np.flatnonzero(np.all((rz >= lo) & (rz <= hi), axis=1))
     out = np.zeros(len(points), dtype=bool)
+    if len(cand) > 64:  # only points a k-d tree finds near a disc (a hair beyond it: exact after)
+        from scipy.spatial import cKDTree
+
+        dist, _ = cKDTree(centres).query(rz[cand], distance_upper_bound=grow * (1 + 1e-6) + 1e-12)
+        cand = cand[np.isfinite(dist)]
     if len(cand):
         d2 = ((rz[cand, None, :] - centres[None, :, :]) ** 2).sum(axis=2).min(axis=1)
         out[cand] = d2 < grow**2

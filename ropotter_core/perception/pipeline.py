@@ -23,7 +23,7 @@ import numpy as np
 
 from ropotter_core.geometry.planar import rotate_z
 from ropotter_core.perception.backproject import RayCache
-from ropotter_core.perception.crop import CropConfig, clay_mask
+from ropotter_core.perception.crop import CropConfig, clay_mask, clay_mask_xyz
 from ropotter_core.perception.markers import (
     AngleEstimate,
     MarkerColorTable,
@@ -154,8 +154,10 @@ class Perception:
         self._cameras[frame.camera_id] = cam
         return cam
 
-    def _split_frame(self, frame: CameraFrame) -> tuple[np.ndarray, dict[str, np.ndarray], int]:
-        """The same from a depth image: uint16 depth and uint8 colour (every camera of ours) take the
+    def _split_frame(
+        self, frame: CameraFrame, finger_pose: Pose | None
+    ) -> tuple[np.ndarray, dict[str, np.ndarray], int]:
+        """The same from a depth image, the clay already cropped (``crop.clay_mask``): uint16 depth and uint8 colour (every camera of ours) take the
         fast path, anything else the dense one; both give bit-identical points in the same order.
 
         Fast path: clay from the camera's clay pixels (``pixels.ClayPixels``: a raw-depth window per
@@ -166,7 +168,7 @@ class Perception:
         depth, color = frame.depth, frame.color
         if not (depth.dtype == np.uint16 and color.dtype == np.uint8 and depth.flags.c_contiguous
                 and color.flags.c_contiguous):
-            return self._split_frame_dense(frame)
+            return self._split_frame_dense(frame, finger_pose)
         plan = self._camera(frame)
         maybe = self._colors.maybe(color, plan.pair)
         mh, lo, hi = self._z_bounds()
@@ -198,10 +200,17 @@ class Perception:
             mi = np.flatnonzero(m & ok)
             ok[mi[self._colors.labels(np.take(col, px[mi], axis=0)) != 0]] = False
         px, d, zw = px[ok], d[ok], zw[ok]
-        clay = _xyz(plan.rays[0], plan.rays[1], plan.origin, px, d, zw)
+        x = plan.rays[0][px] * d + plan.origin[0]
+        y = plan.rays[1][px] * d + plan.origin[1]
+        z = zw.astype(np.float64)
+        keep = np.flatnonzero(clay_mask_xyz(x, y, z, self.config.crop, self.config.finger, finger_pose))
+        clay = np.empty((len(keep), 3))
+        clay[:, 0], clay[:, 1], clay[:, 2] = x[keep], y[keep], z[keep]
         return clay, markers, int(np.count_nonzero(raw))
 
-    def _split_frame_dense(self, frame: CameraFrame) -> tuple[np.ndarray, dict[str, np.ndarray], int]:
+    def _split_frame_dense(
+        self, frame: CameraFrame, finger_pose: Pose | None
+    ) -> tuple[np.ndarray, dict[str, np.ndarray], int]:
         """Every pixel's height, then x, y only for the pixels selected (the reference path)."""
         mh, lo, hi = self._z_bounds()
         d, zw, valid = self._rays.image_heights(frame)
@@ -215,6 +224,7 @@ class Perception:
         up = np.flatnonzero(valid & (zw > lo) & (zw < hi))
         up = up[self._colors.labels(np.take(col, up, axis=0)) == 0]
         clay = self._rays.xyz(frame, up, d[up], zw[up])
+        clay = clay[clay_mask(clay, self.config.crop, self.config.finger, finger_pose)]
         return clay, markers, int(np.count_nonzero(valid))
 
     # ------------------------------------------------------------------ entry points
@@ -236,7 +246,7 @@ class Perception:
             return self._rejected(
                 "non_finite", frame.t, frame.camera_id, frame.index, int(np.count_nonzero(depth))
             )
-        clay, markers, n_valid = self._split_frame(frame)
+        clay, markers, n_valid = self._split_frame(frame, finger_pose)
         if n_valid == 0:
             return self._rejected("empty", frame.t, frame.camera_id, frame.index, 0)
         return self._process(clay, markers, frame.t, finger_pose, frame.camera_id, frame.index, n_valid)
@@ -263,6 +273,7 @@ class Perception:
         if not np.all(np.isfinite(points)):
             return self._rejected("non_finite", t, camera_id, index, len(points))
         clay, markers = self._split_cloud(points, colors)
+        clay = clay[clay_mask(clay, self.config.crop, self.config.finger, finger_pose)]
         return self._process(clay, markers, t, finger_pose, camera_id, index, len(points))
 
     # ------------------------------------------------------------------ the per-frame chain
@@ -297,7 +308,6 @@ class Perception:
         self.n_frames += 1
         detections = centroids(markers, cfg.markers)
         est: AngleEstimate = self.tracker.update(detections, float(t))
-        clay = clay[clay_mask(clay, cfg.crop, cfg.finger, finger_pose)]
         self.last_t = float(t)
         if camera_id:
             self._camera_t[camera_id] = float(t)
