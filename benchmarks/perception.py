@@ -16,6 +16,11 @@ default noise); every frame goes through perception. Reported:
   green marker hidden (target <= 1.0, not a speed target but reported with the rest);
 - ``merged_ucd_mm``: mean UCD from each observation's 1,024 points to the true clay surface.
 
+- ``chain_ms_per_frame``: the whole per-frame chain (``Perception.process``, merges included) on 50
+  frames of the cell, side by side with ``dense_chain_ms_per_frame``, the same chain through the dense
+  reference path (every pixel's height and colour label, the previous implementation), which must
+  give bit-identical results (asserted); ``chain_speedup_vs_dense`` and its CPU-time twin.
+
 Timings take the median of interleaved repeats, so load from other processes hits both sides alike.
 ``frame_cpu_ms`` and ``merge_cpu_ms`` are the same medians in process CPU time: on a shared,
 overloaded machine the wall-clock targets measure the neighbours, the CPU times measure us.
@@ -68,6 +73,19 @@ def _paired(fa, fb, repeats: int) -> tuple[float, float]:
     return 1e3 * float(np.median(ta)), 1e3 * float(np.median(tb))
 
 
+def _paired_cpu(fa, fb, repeats: int) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Interleaved medians (ms) of two functions: (wall, process CPU) for each."""
+    out: list[list[list[float]]] = [[[], []], [[], []]]
+    for _ in range(repeats):
+        for i, f in enumerate((fa, fb)):
+            c0, t0 = time.process_time(), time.perf_counter()
+            f()
+            out[i][0].append(time.perf_counter() - t0)
+            out[i][1].append(time.process_time() - c0)
+    med = [(1e3 * float(np.median(w)), 1e3 * float(np.median(c))) for w, c in out]
+    return med[0], med[1]
+
+
 def run(args: argparse.Namespace) -> dict:
     import open3d as o3d
     from scipy.spatial import cKDTree
@@ -75,6 +93,7 @@ def run(args: argparse.Namespace) -> dict:
     from ropotter_core.eval.chamfer import bcd
     from ropotter_core.geometry.fps import coverage_radius, farthest_point_sample
     from ropotter_core.geometry.planar import rotate_z
+    from ropotter_core.perception import Perception, PerceptionConfig
     from ropotter_core.perception.accuracy import make_cell, run_cell, side_finger_pose, static_path
     from ropotter_core.perception.revolution import RevolutionMerger
 
@@ -135,6 +154,25 @@ def run(args: argparse.Namespace) -> dict:
     ch_ours, ch_scipy = _paired(lambda: bcd(a, b), scipy_bcd, 5 * args.repeats)
     assert abs(bcd(a, b) - scipy_bcd()) < 1e-12
 
+    # --- the whole per-frame chain, ours vs the dense reference path (every pixel's height and
+    # colour label, the previous implementation, kept in the pipeline), same frames, interleaved
+    cell_f = make_cell(seed=args.seed + 2)
+    pose_f = side_finger_pose(cell_f, 0.002)
+    frames = [(fr, t.finger_pose) for t in (cell_f.step(0.04, pose_f) for _ in range(25)) for fr in t.frames]
+
+    def chain(dense: bool):
+        def go():
+            perc = Perception(PerceptionConfig(finger=cell_f.config.finger))
+            if dense:
+                perc._split_frame = perc._split_frame_dense
+            return [perc.process(fr, pose) for fr, pose in frames]
+        return go
+
+    fast_out, dense_out = chain(False)(), chain(True)()
+    assert all(a.clay_points.tobytes() == b.clay_points.tobytes() and a.angle == b.angle
+               for a, b in zip(fast_out, dense_out, strict=True))
+    (ch_ms, ch_cpu), (dn_ms, dn_cpu) = _paired_cpu(chain(False), chain(True), args.repeats)
+
     res = {
         "frame_ms": frame_ms,
         "merge_ms": merge_ms,
@@ -159,6 +197,12 @@ def run(args: argparse.Namespace) -> dict:
         "merged_ucd_mm_max": float(ucds.max()),
         "observations": len(ucds),
         "frames": len(rec.results) + len(rec_hidden.results),
+        "chain_ms_per_frame": ch_ms / len(frames),
+        "chain_cpu_ms_per_frame": ch_cpu / len(frames),
+        "dense_chain_ms_per_frame": dn_ms / len(frames),
+        "dense_chain_cpu_ms_per_frame": dn_cpu / len(frames),
+        "chain_speedup_vs_dense": dn_ms / ch_ms,
+        "chain_cpu_speedup_vs_dense": dn_cpu / ch_cpu,
         "targets": TARGETS,
     }
     res["pass"] = {k: bool(res[k] <= v) for k, v in TARGETS.items()}

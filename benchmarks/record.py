@@ -15,10 +15,14 @@ frames per tick taken from the simulated cell (so the compression sees real dept
 ``replay_realtime_factor`` replays a short session recorded by ``Session`` + ``Recorder`` with raw
 frames (perception + RoPotter-Mesh, nothing re-rendered): session seconds per wall second. Side by
 side on the same store (interleaved, best of three each): ``replay_realtime_factor_zarr_reader``
-reads the frames through zarr (the session-1 reader), and the ``replay_*_ms`` entries split one pass into its parts, each timed alone
-(frame decoding, perception per frame, the estimator per observation), which bound what replay
-can reach on one core: ``replay_ceiling_realtime_factor``. ``replay_realtime_factor_observations``
-replays the same episode's recorded observations through the estimator only (no perception).
+reads the frames through zarr (the session-1 reader), and the ``replay_*_ms`` entries split one pass
+into its parts, each timed alone (frame decoding, perception per frame, the estimator per
+observation), which bound what replay can reach on one core: ``replay_ceiling_realtime_factor``.
+``replay_cpu_realtime_factor`` is the replay's factor in process CPU time (all threads: what one free
+core gives; on a shared, overloaded machine wall clock measures the neighbours) and
+``replay_perception_cpu_ms_per_frame`` perception's CPU time per frame.
+``replay_realtime_factor_observations`` replays the same episode's recorded observations through the
+estimator only (no perception).
 """
 
 from __future__ import annotations
@@ -138,14 +142,20 @@ def _replay_factor(tmp: Path, seconds: float) -> dict:
     out: dict = {}
     # ours and the session-1 zarr reader, interleaved, best of three each (the machine is shared)
     runs: dict[str, list] = {"ours": [], "zarr": [], "obs": []}
+    cpu: list[float] = []
     for _ in range(3):
+        c0 = time.process_time()
         runs["ours"].append(rp.replay_episode(EpisodeStore.open(p), 0))
+        cpu.append(time.process_time() - c0)
         ref_store = EpisodeStore.open(p)
         ref_store.direct_reads = False  # every frame read through zarr, as the session-1 reader did
         runs["zarr"].append(rp.replay_episode(ref_store, 0))
         runs["obs"].append(rp.replay_episode(EpisodeStore.open(p), 0, frames=False))
     r, ref, ro = (max(v, key=lambda x: x.realtime_factor) for v in runs.values())
     out["replay_realtime_factor"] = r.realtime_factor
+    # session seconds per second of this process's CPU time (all its threads): what one free core
+    # would give; on a shared, overloaded machine the wall-clock factor measures the neighbours
+    out["replay_cpu_realtime_factor"] = r.session_s / min(cpu)
     out["live_session_realtime_factor"] = r.session_s / live  # the same session rendered + perceived live
     out["replay_speedup_vs_live"] = r.realtime_factor * live / r.session_s
     out["replay_ms_per_frame"] = r.wall_s / max(r.n_frames, 1) * 1e3
@@ -154,16 +164,17 @@ def _replay_factor(tmp: Path, seconds: float) -> dict:
     out["replay_realtime_factor_zarr_reader"] = ref.realtime_factor
     out["replay_speedup_vs_zarr_reader"] = r.realtime_factor / ref.realtime_factor
     # one pass split into its parts, each timed alone (best of three)
-    t_dec = t_perc = t_est = float("inf")
+    t_dec = t_perc = t_est = c_perc = float("inf")
     for _ in range(3):
         st = EpisodeStore.open(p)
         t0 = time.perf_counter()
         frames = list(rp._frame_stream(st, 0))
         t_dec = min(t_dec, time.perf_counter() - t0)
         perc = Perception(PerceptionConfig(finger=s.finger))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         obs = [o for o in (perc.process(fr, pose).observation for _, _, fr, pose in frames) if o is not None]
         t_perc = min(t_perc, time.perf_counter() - t0)
+        c_perc = min(c_perc, time.process_time() - c0)
         mesh = MeshTracker(s.finger)
         t0 = time.perf_counter()
         for o in obs:
@@ -172,6 +183,7 @@ def _replay_factor(tmp: Path, seconds: float) -> dict:
     n = max(len(frames), 1)
     out["replay_decode_ms_per_frame"] = t_dec / n * 1e3
     out["replay_perception_ms_per_frame"] = t_perc / n * 1e3
+    out["replay_perception_cpu_ms_per_frame"] = c_perc / n * 1e3
     out["replay_estimator_ms_per_obs"] = t_est / max(len(obs), 1) * 1e3
     out["replay_ceiling_realtime_factor"] = r.session_s / (t_perc + t_est)  # decoding overlapped
     return out

@@ -164,3 +164,13 @@ def test_replayed_stream_matches_the_previous_dense_pipeline(recorded_frames):
         assert (a.angle, a.markers, a.accepted, a.flags, a.n_points) == (b.angle, b.markers, b.accepted, b.flags, b.n_points)
         assert a.clay_points.tobytes() == b.clay_points.tobytes()
         assert {k: d.xy.tobytes() for k, d in a.detections.items()} == {k: d.xy.tobytes() for k, d in b.detections.items()}
+
+
+def test_replay_with_the_estimator_overlapped_is_identical():
+    """replay_episode's estimator thread gives exactly the sequential replay's report."""
+    from ropotter_core.data.replay import replay_episode
+    from ropotter_core.data.store import EpisodeStore
+
+    a = replay_episode(EpisodeStore.open(SESSION), 0, overlap=True)
+    b = replay_episode(EpisodeStore.open(SESSION), 0, overlap=False)
+    assert a.identical and b.identical and a.diffs == b.diffs and a.n_obs_replayed == b.n_obs_replayed >= 2

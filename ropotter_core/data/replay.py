@@ -137,12 +137,14 @@ def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
 
 def replay_episode(
     store: EpisodeStore, k: int = 0, policy: Any = None, estimator: bool = True, finger: Any = None,
-    progress: bool = False, frames: bool = True,
+    progress: bool = False, frames: bool = True, overlap: bool = True,
 ) -> ReplayReport:
     """Replay episode ``k`` of ``store`` headless and deterministically; see the module docstring.
 
     ``frames`` False replays the recorded observations (estimator and policy only) even where raw
-    frames were recorded.
+    frames were recorded. ``overlap`` (frames mode) runs the estimator and the policy on one worker
+    thread, in observation order, while perception goes on with the next frames (NumPy and SciPy
+    release the GIL in their heavy loops); the results are the same as without it.
     """
     from ropotter_core.perception import Perception, PerceptionConfig
     from ropotter_core.session import MeshTracker
@@ -184,18 +186,31 @@ def replay_episode(
         bar = tqdm(total=None, desc=f"replay episode {ep.index}", unit="frame")
     t0 = time.perf_counter()
     if mode == "frames":
+        from concurrent.futures import ThreadPoolExecutor
+
         perc = Perception(PerceptionConfig(finger=finger))
         last_tick = None
-        for _, tick, fr, pose in _frame_stream(store, k):
-            if last_tick is not None and tick != last_tick:
-                angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
-            last_tick = tick
-            res = perc.process(fr, pose)
-            n_frames += 1
-            if bar is not None:
-                bar.update(1)
-            if res.observation is not None:
-                on_obs(res.observation, tick)
+        worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="replay-estimator") if overlap else None
+        pending = []
+        try:
+            for _, tick, fr, pose in _frame_stream(store, k):
+                if last_tick is not None and tick != last_tick:
+                    angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
+                last_tick = tick
+                res = perc.process(fr, pose)
+                n_frames += 1
+                if bar is not None:
+                    bar.update(1)
+                if res.observation is not None:
+                    if worker is None:
+                        on_obs(res.observation, tick)
+                    else:  # one worker: the estimator sees the observations in order
+                        pending.append(worker.submit(on_obs, res.observation, tick))
+            for f in pending:
+                f.result()  # re-raises an estimator or policy error here
+        finally:
+            if worker is not None:
+                worker.shutdown(wait=True)
         if last_tick is not None:
             angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
     else:
