@@ -21,6 +21,11 @@ default noise); every frame goes through perception. Reported:
   reference path (every pixel's height and colour label, the previous implementation), which must
   give bit-identical results (asserted); ``chain_speedup_vs_dense`` and its CPU-time twin.
 
+``--against REV`` also runs perception of revision ``REV`` (``ropotter_core`` extracted with
+``git archive``) and ours alternately in fresh processes over every frame of the CI replay session
+(``tests/data/replay_session.zarr``): best CPU time per frame, the speed-up, and whether every
+output (cropped clay, angles, flags, merged points, cross-sections) hashes the same.
+
 Timings take the median of interleaved repeats, so load from other processes hits both sides alike.
 ``frame_cpu_ms`` and ``merge_cpu_ms`` are the same medians in process CPU time: on a shared,
 overloaded machine the wall-clock targets measure the neighbours, the CPU times measure us.
@@ -29,7 +34,13 @@ overloaded machine the wall-clock targets measure the neighbours, the CPU times 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -47,6 +58,84 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--revolutions", type=float, default=3.0, help="wheel turns to simulate per scenario")
     p.add_argument("--repeats", type=int, default=9, help="timing repeats (median)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--against", default=None,
+        help="git revision whose perception to time side by side on tests/data/replay_session.zarr",
+    )
+    p.add_argument("--rounds", type=int, default=3, help="alternating ours / theirs rounds with --against")
+
+
+SESSION = Path(__file__).resolve().parent.parent / "tests" / "data" / "replay_session.zarr"
+
+
+def _session_loop(repeats: int) -> dict:
+    """Perception over every recorded frame of the CI replay session: best process-CPU time of
+    ``repeats`` passes (a fresh Perception each, after one warm-up) and a digest of every output."""
+    import hashlib
+
+    from ropotter_core.data.replay import _frame_stream
+    from ropotter_core.data.store import EpisodeStore
+    from ropotter_core.perception import Perception
+
+    frames = [(fr, pose) for _, _, fr, pose in _frame_stream(EpisodeStore.open(SESSION), 0)]
+    best, digest = float("inf"), ""
+    for _ in range(repeats + 1):
+        perc, h = Perception(), hashlib.sha256()
+        c0 = time.process_time()
+        res = [perc.process(fr, pose) for fr, pose in frames]
+        best = min(best, time.process_time() - c0)
+        for r in res:
+            h.update(r.clay_points.tobytes() + repr((r.angle, r.flags)).encode())
+            if r.observation is not None:
+                h.update(r.observation.points.tobytes() + r.observation.cross_section.tobytes())
+        digest = h.hexdigest()
+    return {"cpu_ms_per_frame": 1e3 * best / len(frames), "frames": len(frames), "digest": digest}
+
+
+def _loop_in_subprocess(package_root: str, repeats: int) -> dict:
+    """``_session_loop`` in a fresh process that imports ``ropotter_core`` from ``package_root``."""
+    root = Path(__file__).resolve().parent.parent
+    code = (
+        "import json, ropotter_core; from benchmarks.perception import _session_loop; "
+        f"r = _session_loop({repeats}); r['package'] = ropotter_core.__file__; print(json.dumps(r))"
+    )
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([package_root, str(root)]))
+    out = subprocess.run([sys.executable, "-c", code], cwd=package_root, env=env, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"perception loop failed for {package_root}: {out.stderr.strip()[-2000:]}")
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    if not Path(r["package"]).resolve().is_relative_to(Path(package_root).resolve()):
+        raise RuntimeError(f"perception loop imported {r['package']}, not the package under {package_root}")
+    return r
+
+
+def _against(args: argparse.Namespace) -> dict:
+    """Ours and revision ``args.against`` alternately in fresh processes on the same recorded frames."""
+    from tqdm import tqdm
+
+    root = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory(prefix="ropotter-bench-") as tmp:
+        arch = subprocess.run(
+            ["git", "archive", "--format=tar", args.against, "ropotter_core"], cwd=root, capture_output=True
+        )
+        if arch.returncode != 0:
+            raise ValueError(f"--against {args.against!r}: {arch.stderr.decode().strip()}")
+        subprocess.run(["tar", "-x", "-C", tmp], input=arch.stdout, check=True)
+        ours, theirs = [], []
+        for _ in tqdm(range(args.rounds), desc=f"perception ours vs {args.against}", leave=False):
+            ours.append(_loop_in_subprocess(str(root), args.repeats))
+            theirs.append(_loop_in_subprocess(tmp, args.repeats))
+    o = float(np.median([r["cpu_ms_per_frame"] for r in ours]))
+    t = float(np.median([r["cpu_ms_per_frame"] for r in theirs]))
+    return {
+        "rev": args.against,
+        "rounds": args.rounds,
+        "frames": ours[0]["frames"],
+        "ours_cpu_ms_per_frame": o,
+        "their_cpu_ms_per_frame": t,
+        "cpu_speedup": t / o,
+        "identical_outputs": len({r["digest"] for r in ours + theirs}) == 1,
+    }
 
 
 def _median_ms(fn, repeats: int) -> tuple[float, float]:
@@ -205,6 +294,8 @@ def run(args: argparse.Namespace) -> dict:
         "chain_cpu_speedup_vs_dense": dn_cpu / ch_cpu,
         "targets": TARGETS,
     }
+    if args.against:
+        res["against"] = _against(args)
     res["pass"] = {k: bool(res[k] <= v) for k, v in TARGETS.items()}
     res["all_pass"] = all(res["pass"].values())
     return res
