@@ -174,3 +174,35 @@ def test_replay_with_the_estimator_overlapped_is_identical():
     a = replay_episode(EpisodeStore.open(SESSION), 0, overlap=True)
     b = replay_episode(EpisodeStore.open(SESSION), 0, overlap=False)
     assert a.identical and b.identical and a.diffs == b.diffs and a.n_obs_replayed == b.n_obs_replayed >= 2
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_cameras_and_scales_give_the_dense_path_bit_for_bit(seed):
+    """Random small cameras anywhere around the wheel (looking at it, grazing, from below), random
+    depth scales and depths over the whole uint16 range, colours near the markers' and anything."""
+    rng = np.random.default_rng(100 + seed)
+    perc = Perception(ODD if seed % 2 else PerceptionConfig())
+    kept = 0
+    for i in range(6):
+        h, w = rng.integers(10, 40, 2)
+        K = CameraIntrinsics(int(w), int(h), *rng.uniform(5, 40, 2), *rng.uniform(0, [w, h]))
+        eye = rng.uniform([-0.4, -0.4, -0.1], [0.4, 0.4, 0.5])
+        f = rng.uniform([-0.05, -0.05, 0.0], [0.05, 0.05, 0.1]) - eye  # looking at the clay
+        f /= np.linalg.norm(f)
+        x = np.cross(f, rng.normal(size=3))
+        x /= np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = np.column_stack([x, np.cross(f, x), f]), eye
+        scale = float(rng.choice([1e-4, 2.5e-4, 1e-3, 1e-5]))
+        depth = rng.integers(0, 65536, (h, w)).astype(np.uint16)
+        near = rng.random((h, w)) < 0.7  # most pixels at depths around the clay
+        dist = np.linalg.norm(eye) / scale
+        depth[near] = np.clip(rng.normal(dist, 0.08 / scale, near.sum()), 0, 65535)
+        col = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
+        pick = np.array(list(perc.config.markers.colors.values()), np.uint8)[rng.integers(0, 2, (h, w))]
+        m = rng.random((h, w)) < 0.4
+        col[m] = np.clip(pick[m].astype(int) + rng.integers(-30, 31, (m.sum(), 3)), 0, 255)
+        fr = CameraFrame(f"cam{i % 3}", depth, scale, col, K, T, float(i))
+        pose = Pose(rng.uniform([-0.1, -0.1, 0.0], [0.1, 0.1, 0.15])) if i % 2 else None
+        kept += _assert_same_split(perc, fr, pose)
+    assert kept > 20  # the comparison saw clay points

@@ -153,7 +153,7 @@ def camera_pixels(frame: CameraFrame, key: bytes, radius: float, z_lo: float, z_
         a.setflags(write=False)
     cam = CameraPixels(key, rays, rz32, T[:3, 3].copy(), np.float32(frame.T_W_C[2][3]),
                        np.float32(frame.depth_scale), clay, int(pair(frame.color)))
-    if len(_CAMERAS) >= 16:
+    if len(_CAMERAS) >= 8:  # ~2.4 MB each at 320 x 240
         _CAMERAS.clear()  # atomic: other threads see either the old entries or none
     _CAMERAS[key] = cam
     return cam
