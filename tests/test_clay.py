@@ -135,15 +135,15 @@ def _pose(r, az, h, tilt, tdir) -> Pose:
 # found with more examples (session 2): a plunge at the centre left clay inside the tip in the upper half
 # of a slice (the sweep was taken at slice centres only; the tip's section grows fast within a slice)
 @example(path=[(0, 0, 0.03125, 0, 0)] * 3 + [(0, 0, 0.010442932942900864, 0, 0)], mass=0.25, seed=0)
-# known and open (session 2, fails on the older code too): a tilted finger swept through most of the lump
-# in one tick leaves more clay than the rings can take beside it; ``_dump`` then puts the rest on a ring
-# regardless of the finger. Strict: once fixed, this example passes and the xfail fails.
+# found with more examples (session 2): a tilted finger swept through most of the lump in one call left
+# more clay than the rings beside it could take, and ``_dump`` put the rest inside the finger; long moves
+# are now carved as consecutive moves of at most ``ClayConfig.max_carve``
 @example(
     path=[(0, 0, 0, 0, 0)] * 3
     + [(0, 0, 0.03125, 0, 0), (0.046875, 1.0, 0, 0.5, 0), (0.046875, 3.0, 0, 0, 0)],
     mass=0.25,
     seed=0,
-).xfail(reason="_dump overflow lands inside the finger", raises=AssertionError)
+)
 def test_volume_conserved_and_nothing_left_in_the_finger(path, mass, seed):
     m = ClayModel(ClayConfig(mass_kg=mass), 0.15, seed=seed)
     v0 = m.volume()

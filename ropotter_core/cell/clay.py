@@ -91,6 +91,10 @@ class ClayConfig:
     slump_slenderness: float = 30.0  # lambda: wall height above a slice over its thickness before it buckles
     slump_min_thickness: float = 0.0015  # t_min
     substep: float = 0.001  # finger motion per internal sub-step (scallops between sub-poses: ~20 um)
+    # a longer move in one call is carved as consecutive moves of at most this (the arm's safety layer
+    # allows 4 mm a tick, so robot-driven steps are never split): one carve of a long sweep can displace
+    # more clay than the rings beside it can take, and the overflow would land inside the finger
+    max_carve: float = 0.005
     cut_margin: float = 2e-5  # the sweep is grown by this much (m): the extremum search is good to ~15 um
 
     def __post_init__(self) -> None:
@@ -105,7 +109,7 @@ class ClayConfig:
         if self.lump_radius is None:
             r = (self.volume / (np.pi * self.lump_aspect * self._shape_factor)) ** (1 / 3)
             object.__setattr__(self, "lump_radius", float(r))
-        for name in ("lump_radius", "dz", "max_height", "lift_thickness", "substep"):
+        for name in ("lump_radius", "dz", "max_height", "lift_thickness", "substep", "max_carve"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"clay {name} must be positive and finite, got {v}")
@@ -556,6 +560,14 @@ class ClayModel:
                     f"finger {name} puts the finger below the wheel surface (lowest point z = {low:.4f} m)"
                 )
         c = self.config
+        span = max(np.linalg.norm(b0 - a0), np.linalg.norm(b1 - a1))
+        if span > c.max_carve:
+            subs = _sub_poses(pose_from, pose_to, int(np.ceil(span / c.max_carve)))
+            # only when every sub-pose is above the wheel (a bad one is refused above, state unchanged)
+            if all(min(p[0][2], p[1][2]) - finger.radius >= -1e-9 for p in (finger_segment(finger, q) for q in subs)):
+                for q0, q1 in zip(subs[:-1], subs[1:], strict=True):
+                    self.step(finger, q0, q1)
+                return
         n_used = self.n_used()
         top_z = n_used * self.dz
         zmin = min(a0[2], a1[2], b0[2], b1[2]) - finger.radius
@@ -896,3 +908,14 @@ def _seg_axis_dist(p: np.ndarray, q: np.ndarray) -> float:
     dd = d @ d
     u = 0.0 if dd < 1e-18 else float(np.clip(-(p[:2] @ d) / dd, 0.0, 1.0))
     return float(np.hypot(*(p[:2] + u * d)))
+
+
+def _sub_poses(a: Pose, b: Pose, n: int) -> list[Pose]:
+    """n + 1 poses from a to b: positions on the straight line, orientations by slerp."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    f = np.linspace(0.0, 1.0, n + 1)
+    rots = Slerp([0.0, 1.0], Rotation.concatenate([a.rotation, b.rotation]))(f)
+    out = [Pose.from_rotation(a.position + fi * (b.position - a.position), rots[i]) for i, fi in enumerate(f)]
+    out[0], out[-1] = a, b  # the ends exactly as given
+    return out
