@@ -97,6 +97,8 @@ def _policies_command(args: argparse.Namespace, out) -> str:
                  "clip_model", "mesh_table_json",
                  "clip_variant", "render_size", "render_spp", "mesh_table", "mesh_duration"):
         v = getattr(args, flag)
+        if args.mesh_table_json and flag in ("mesh_table", "mesh_duration"):
+            continue  # Table I comes from the file
         if v is not None:
             parts += [f"--{flag.replace('_', '-')}", str(v)]
     parts += ["--out", str(out), "--json"]

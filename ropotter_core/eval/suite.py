@@ -119,8 +119,13 @@ def findings(res: dict) -> list[str]:
     if ob:
         tot = sum(r.get("over_budget") or 0 for c in ob for r in c["rollouts"])
         ch = sum(r.get("chunks") or 0 for c in ob for r in c["rollouts"])
-        out.append(f"Inference over budget in {tot} of {ch} chunks (the cell moves on while the policy thinks: late "
-                   "chunks lose their first actions as stale), which degrades every method on this machine.")
+        if res["config"].get("latency_ms") is not None:
+            out.append(f"Measured wall-clock inference was over budget in {tot} of {ch} chunks on this machine; chunks "
+                       f"were delivered at the fixed {res['config']['latency_ms']:g} ms latency, so that did not change "
+                       "the bowls (run with --measured-latency to let it).")
+        else:
+            out.append(f"Inference over budget in {tot} of {ch} chunks (the cell moves on while the policy thinks: "
+                       "late chunks lose their first actions as stale), which degrades every method on this machine.")
     tg = res["targets"]
     if tg["vs_dp3_at_250_350g"] and not tg["proposed_beat_dp3_everywhere"]:
         lose = [k for k, v in tg["vs_dp3_at_250_350g"].items() if not v["beats_dp3"]]
