@@ -14,13 +14,8 @@ medians and their ratio are reported (wall and CPU time). On a shared machine co
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
-import sys
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -69,43 +64,13 @@ def _cell_loop(task: str, mass: float, seconds: float, dt: float, progress: bool
     }
 
 
-def _loop_in_subprocess(package_root: str, args: argparse.Namespace) -> dict:
-    """``_cell_loop`` in a fresh process that imports ``ropotter_core`` from ``package_root``."""
-    code = (
-        "import json, ropotter_core; from benchmarks.cell import _cell_loop; "
-        f"r = _cell_loop({args.task!r}, {args.mass!r}, {args.seconds!r}, {args.dt!r}, False); "
-        "r['package'] = ropotter_core.__file__; print(json.dumps(r))"
-    )
-    root = Path(__file__).resolve().parent.parent
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([package_root, str(root)]))
-    # the working directory comes first on sys.path: run where the package under test is
-    out = subprocess.run(
-        [sys.executable, "-c", code], cwd=package_root, env=env, capture_output=True, text=True
-    )
-    if out.returncode != 0:
-        raise RuntimeError(f"cell loop failed for {package_root}: {out.stderr.strip()[-2000:]}")
-    r = json.loads(out.stdout.strip().splitlines()[-1])
-    if not Path(r["package"]).resolve().is_relative_to(Path(package_root).resolve()):
-        raise RuntimeError(f"cell loop imported {r['package']}, not the package under {package_root}")
-    return r
-
-
 def _against(args: argparse.Namespace) -> dict:
     """Ours and revision ``args.against`` alternately in fresh processes; medians and ratios."""
-    from tqdm import tqdm
+    from benchmarks.against import rounds
 
-    root = Path(__file__).resolve().parent.parent
-    with tempfile.TemporaryDirectory(prefix="ropotter-bench-") as tmp:
-        arch = subprocess.run(
-            ["git", "archive", "--format=tar", args.against, "ropotter_core"], cwd=root, capture_output=True
-        )
-        if arch.returncode != 0:
-            raise ValueError(f"--against {args.against!r}: {arch.stderr.decode().strip()}")
-        subprocess.run(["tar", "-x", "-C", tmp], input=arch.stdout, check=True)
-        ours, theirs = [], []
-        for _ in tqdm(range(args.rounds), desc=f"ours vs {args.against}", leave=False):
-            ours.append(_loop_in_subprocess(str(root), args))
-            theirs.append(_loop_in_subprocess(tmp, args))
+    call = (f"from benchmarks.cell import _cell_loop; "
+            f"r = _cell_loop({args.task!r}, {args.mass!r}, {args.seconds!r}, {args.dt!r}, False)")
+    ours, theirs = rounds(args.against, args.rounds, call, "cell loop")
     sim = ours[0]["n_ticks"] * args.dt
 
     def med(runs: list[dict], key: str) -> float:

@@ -34,11 +34,6 @@ overloaded machine the wall-clock targets measure the neighbours, the CPU times 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -92,39 +87,12 @@ def _session_loop(repeats: int) -> dict:
     return {"cpu_ms_per_frame": 1e3 * best / len(frames), "frames": len(frames), "digest": digest}
 
 
-def _loop_in_subprocess(package_root: str, repeats: int) -> dict:
-    """``_session_loop`` in a fresh process that imports ``ropotter_core`` from ``package_root``."""
-    root = Path(__file__).resolve().parent.parent
-    code = (
-        "import json, ropotter_core; from benchmarks.perception import _session_loop; "
-        f"r = _session_loop({repeats}); r['package'] = ropotter_core.__file__; print(json.dumps(r))"
-    )
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([package_root, str(root)]))
-    out = subprocess.run([sys.executable, "-c", code], cwd=package_root, env=env, capture_output=True, text=True)
-    if out.returncode != 0:
-        raise RuntimeError(f"perception loop failed for {package_root}: {out.stderr.strip()[-2000:]}")
-    r = json.loads(out.stdout.strip().splitlines()[-1])
-    if not Path(r["package"]).resolve().is_relative_to(Path(package_root).resolve()):
-        raise RuntimeError(f"perception loop imported {r['package']}, not the package under {package_root}")
-    return r
-
-
 def _against(args: argparse.Namespace) -> dict:
     """Ours and revision ``args.against`` alternately in fresh processes on the same recorded frames."""
-    from tqdm import tqdm
+    from benchmarks.against import rounds
 
-    root = Path(__file__).resolve().parent.parent
-    with tempfile.TemporaryDirectory(prefix="ropotter-bench-") as tmp:
-        arch = subprocess.run(
-            ["git", "archive", "--format=tar", args.against, "ropotter_core"], cwd=root, capture_output=True
-        )
-        if arch.returncode != 0:
-            raise ValueError(f"--against {args.against!r}: {arch.stderr.decode().strip()}")
-        subprocess.run(["tar", "-x", "-C", tmp], input=arch.stdout, check=True)
-        ours, theirs = [], []
-        for _ in tqdm(range(args.rounds), desc=f"perception ours vs {args.against}", leave=False):
-            ours.append(_loop_in_subprocess(str(root), args.repeats))
-            theirs.append(_loop_in_subprocess(tmp, args.repeats))
+    call = f"from benchmarks.perception import _session_loop; r = _session_loop({args.repeats})"
+    ours, theirs = rounds(args.against, args.rounds, call, "perception loop")
     o = float(np.median([r["cpu_ms_per_frame"] for r in ours]))
     t = float(np.median([r["cpu_ms_per_frame"] for r in theirs]))
     return {
