@@ -41,7 +41,7 @@ import numpy as np
 
 from ropotter_core.cameras.calibration import Calibration
 from ropotter_core.cameras.clock import ClockConfig, ClockSync
-from ropotter_core.types import CameraFrame, CameraIntrinsics
+from ropotter_core.types import CameraFrame, CameraIntrinsics, check_T_W_C
 
 
 def _rs():
@@ -274,9 +274,7 @@ class RealSenseCamera:
         self.serial = serial
         self.camera_id = camera_id or serial
         self.config = config or RealSenseConfig()
-        self.T_W_C = np.eye(4) if T_W_C is None else np.asarray(T_W_C, dtype=float).copy()
-        if self.T_W_C.shape != (4, 4) or not np.all(np.isfinite(self.T_W_C)):
-            raise ValueError(f"camera {serial}: T_W_C must be a finite 4x4 matrix")
+        self.T_W_C = np.eye(4) if T_W_C is None else check_T_W_C(T_W_C, serial).copy()
         self._opener = opener
         self._stream: FramesetStream | None = None
         self._align = _rs().align(_rs().stream.color)
