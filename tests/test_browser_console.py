@@ -203,7 +203,9 @@ def test_record_then_stop_puts_an_episode_on_disk(console, pw, tmp_path):
         page.fill("#rec-name", "browser_take")
         page.click("#rec-start")
         wait_until(lambda: svc.state_dict()["recording"]["ticks"] >= 10, 120, what="ticks recorded")
-        assert "recording browser_take.zarr" in page.locator("#session").inner_text()
+        # the page shows it at its next state update (the service already records)
+        wait_until(lambda: "recording browser_take.zarr" in page.locator("#session").inner_text(), 30,
+                   what="the page showing the take")
         page.click("#rec-stop")
         wait_until(lambda: "episode 0 saved" in page.locator("#message").inner_text(), 120, what="saved message")
         page.click("#label-success")
