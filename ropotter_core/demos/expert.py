@@ -287,7 +287,7 @@ class BowlExpert:
             yield _Observe()
             prev, m = m, self._latest
             self.pass_log.append(m)
-            if m.outer_diameter < prev.outer_diameter - 0.008 or m.height < prev.height - 0.008:
+            if _slumped(prev, m):
                 self.phases.append("slumped")  # the wall folded: a potter would start over
                 break
             rise = max(m.height - prev.height, 0.0) if self.passes else 0.0
@@ -348,7 +348,7 @@ class BowlExpert:
             yield _Observe()
             prev, m = m, self._latest
             self.pass_log.append(m)
-            if m.outer_diameter < prev.outer_diameter - 0.008 or m.height < prev.height - 0.008:
+            if _slumped(prev, m):
                 self.phases.append("slumped")  # the wall folded: a potter would start over
                 break
             d_od, d_h = m.outer_diameter / 2 - R, m.height - H
@@ -409,3 +409,8 @@ class BowlExpert:
         missed = "slumped" in self.phases or f is None or abs(f.outer_diameter - od) > self.config.flag_tol or abs(f.height - H) > self.config.flag_tol
         return ExpertReport(self.config.task, od, H, None if f is None else f.outer_diameter,
                             None if f is None else f.height, self.passes, bool(missed), tuple(self.phases))
+
+
+def _slumped(prev: ClayMeasure, m: ClayMeasure, drop: float = 0.008) -> bool:
+    """The wall folded between two measures: diameter or height fell by more than ``drop`` (m)."""
+    return m.outer_diameter < prev.outer_diameter - drop or m.height < prev.height - drop
