@@ -275,6 +275,8 @@ def cell_metrics(results: list[dict], demos: DemoSet | None, task: str, tol_mm: 
 # ---------------------------------------------------------------------- the whole table
 def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
     """Run (or resume) the sweep and compute every cell. ``clip``: a ClipEmbedder or None (skipped)."""
+    from ropotter_core.policy.rollout import MAX_DEMO_FACTOR, StopRule
+
     problems: list[str] = []
     usable: dict[tuple[str, str], dict] = {}
     ck_info: dict[str, dict | str] = {}
@@ -345,8 +347,9 @@ def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
             "label uses; read for the report only, never to stop)"
             if any(r.get("collapsed") is not None for rs in by_cell.values() for r in rs)
             else "not exposed by these results (older RolloutReport without a collapsed flag): shown as n/a",
-            "ended_by": "policy_finished: the commanded finger worked the clay, then stayed >= 120 mm for 0.5 s "
-            "(the demos' finish); max_seconds: the fallback maximum (1.5 x the longest demo unless --seconds); "
+            "ended_by": f"policy_finished: the commanded finger worked the clay, then stayed >= "
+            f"{StopRule().finish_z * 1e3:.0f} mm for {StopRule().hold_s} s (the demos' finish); max_seconds: the "
+            f"fallback maximum ({MAX_DEMO_FACTOR} x the longest demo unless --seconds); "
             "estop: the safety layer's e-stop latched. No goal or truth-based stop in evaluation.",
             "latency": f"chunks delivered {cfg.latency_ms} ms after planning (the inference budget), so the "
             "machine's load does not score the policy; measured inference times are reported beside"

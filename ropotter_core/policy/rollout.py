@@ -36,11 +36,13 @@ class StopRule:
 
     Worked: the commanded finger tip has spent ``work_s`` in all below ``work_z`` (the demos press to the
     floor, 10-25 mm, within seconds; the start pose and the approach are far above). Finished: after
-    that, the commanded tip has stayed at or above ``finish_z`` for ``hold_s`` without a break (the demos
-    lift to 130 mm and hold 0.6-1.0 s above 120 mm at their end; no pass in between goes above ~90 mm).
+    that, the commanded tip has stayed at or above ``finish_z`` for ``hold_s`` without a break. The demos
+    lift to 130 mm and hold 0.6-1.0 s at their end; between their first and last press no command goes
+    above 80 mm (wide and tall expert demos, 40 each). ``finish_z`` sits midway: a policy imitating the
+    finish hovers a little under 130 mm (RoPotter-Mesh held 116-120 mm and never met a 120 mm rule).
     """
 
-    finish_z: float = 0.12
+    finish_z: float = 0.10
     hold_s: float = 0.5
     work_z: float = 0.05
     work_s: float = 1.0
