@@ -32,21 +32,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-reference", action="store_true", help="skip the simple-DP3 reference (tests)")
 
 
-def _observation(store: Path, row: int):
-    import zarr
-
-    from ropotter_core.types import Observation
-
-    d = zarr.open_group(str(store), mode="r")["data"]
-    return Observation(
-        points=d["point_cloud"][row],
-        t=float(d["t"][row]),
-        cross_section=d["cross_section"][row],
-        cross_section_mask=d["cross_section_mask"][row],
-        mesh_vertices=d["mesh_vertices"][row][d["mesh_mask"][row]],
-    )
-
-
 def run(args: argparse.Namespace) -> dict:
     from ropotter_core.policy.threads import prefer_passive_openmp
 
@@ -54,7 +39,7 @@ def run(args: argparse.Namespace) -> dict:
     import torch
     from tqdm import tqdm
 
-    from ropotter_core.policy.dataset import load_samples
+    from ropotter_core.policy.dataset import load_samples, recorded_observation
     from ropotter_core.policy.diffusion import DiffusionPolicyCore, Normalizers
     from ropotter_core.policy.inference import DiffusionPolicy
     from ropotter_core.policy.model import DiffusionPolicyNet, PolicyConfig, count_parameters
@@ -75,7 +60,7 @@ def run(args: argparse.Namespace) -> dict:
         store = write_synthetic_dataset(
             Path(tmp) / "syn.zarr", n_episodes=4, ticks_per_episode=8 * args.batch_size // 4 + 8
         )
-        obs = _observation(store, 8)
+        obs = recorded_observation(store, 8)
         pose = Pose(np.array([0.05, 0.0, 0.04]))
         for name, cfg in tqdm(specs, desc="train", unit="model"):
             res = train(

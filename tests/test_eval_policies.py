@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 import zarr
 
 from app.cli import main
@@ -14,13 +13,7 @@ from ropotter_core.eval.clip_backend import make_random_model
 from ropotter_core.eval.policy_eval import classify_failures, load_demos
 from ropotter_core.policy.synthetic import write_synthetic_dataset
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _label(path, tasks):

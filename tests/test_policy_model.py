@@ -6,15 +6,7 @@ from ropotter_core.policy.encoders import PointEncoder, PoseMLP, make_point_enco
 from ropotter_core.policy.model import DiffusionPolicyNet, PolicyConfig
 from ropotter_core.policy.unet import ConditionalUnet1D, GemmConv1d
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Tests share 2 cores with other jobs: one intra-op thread avoids OpenMP spin-waiting on a busy core
-    (measured here 8x faster per training step under load than 2 threads)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_dp3_encoder_has_dp3_layer_sizes_and_is_permutation_invariant():

@@ -5,22 +5,13 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from app.cli import main
 from ropotter_core.policy.inference import DiffusionPolicy
 from ropotter_core.policy.rollout import RolloutConfig, demonstrated_bowls, run_rollout
 from ropotter_core.policy.synthetic import write_synthetic_dataset
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Tests share 2 cores with other jobs: one intra-op thread avoids OpenMP spin-waiting on a busy core
-    (measured here 8x faster per training step under load than 2 threads)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

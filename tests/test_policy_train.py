@@ -6,7 +6,7 @@ import torch
 
 from ropotter_core.data import schema
 from ropotter_core.policy.checkpoint import load_checkpoint, save_checkpoint
-from ropotter_core.policy.dataset import load_samples
+from ropotter_core.policy.dataset import load_samples, recorded_observation
 from ropotter_core.policy.inference import DiffusionPolicy, NonFiniteActionError
 from ropotter_core.policy.model import PolicyConfig
 from ropotter_core.policy.synthetic import write_synthetic_dataset
@@ -16,14 +16,7 @@ from ropotter_core.types import Observation, Policy, Pose
 TINY = dict(down_dims=(16, 32))
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Tests share 2 cores with other jobs: one intra-op thread avoids OpenMP spin-waiting on a busy core
-    (measured here 8x faster per training step under load than 2 threads)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
@@ -45,19 +38,6 @@ def trained(store, tmp_path_factory):
         progress=False,
     )
     return res, out
-
-
-def _obs(store, row=0):
-    import zarr
-
-    d = zarr.open_group(str(store), mode="r")["data"]
-    return Observation(
-        points=d["point_cloud"][row],
-        t=float(d["t"][row]),
-        cross_section=d["cross_section"][row],
-        cross_section_mask=d["cross_section_mask"][row],
-        mesh_vertices=d["mesh_vertices"][row][d["mesh_mask"][row]],
-    )
 
 
 def test_tiny_training_lowers_the_loss(trained):
@@ -84,7 +64,7 @@ def test_policy_act_returns_a_timed_chunk(trained, store):
     _, out = trained
     pol = DiffusionPolicy.from_checkpoint(out, encoder="2d", seed=0)  # a train --out folder reads policy.pt
     assert isinstance(pol, Policy)
-    obs = _obs(store)
+    obs = recorded_observation(store, 0)
     chunk = pol.act(obs, Pose(np.array([0.05, 0.0, 0.03])), t=10.0)
     assert len(chunk.targets) == 8
     np.testing.assert_allclose(chunk.due_times, 10.0 + np.arange(8) / schema.CONTROL_HZ)
@@ -105,7 +85,7 @@ def test_save_and_load_give_identical_outputs(trained, store, tmp_path):
     )
     a = DiffusionPolicy.from_checkpoint(out / POLICY, seed=3)
     b = DiffusionPolicy.from_checkpoint(tmp_path / "copy.pt", seed=3, trace=False)  # eager vs traced too
-    obs, pose = _obs(store, 8), Pose(np.array([0.05, 0.0, 0.03]))
+    obs, pose = recorded_observation(store, 8), Pose(np.array([0.05, 0.0, 0.03]))
     ca, cb = a.act(obs, pose, 1.0), b.act(obs, pose, 1.0)
     for ta, tb in zip(ca.targets, cb.targets, strict=True):
         np.testing.assert_allclose(ta.pose.position, tb.pose.position, atol=1e-6)
@@ -115,7 +95,9 @@ def test_save_and_load_give_identical_outputs(trained, store, tmp_path):
 def test_bad_observations_raise_and_change_nothing(trained, store):
     _, out = trained
     pol = DiffusionPolicy.from_checkpoint(out / POLICY, seed=0)
-    obs = _obs(store)
+    with pytest.raises(ValueError, match="row 100000 is outside"):
+        recorded_observation(store, 100_000)
+    obs = recorded_observation(store, 0)
     pose = Pose(np.array([0.05, 0.0, 0.03]))
     pol.act(obs, pose, 0.0)
     before = list(pol._history)
@@ -138,7 +120,7 @@ def test_a_nan_action_never_leaves_the_policy(trained, store):
     with torch.no_grad():
         pol.core.net.unet.final[1].bias.fill_(float("nan"))
     with pytest.raises(NonFiniteActionError):
-        pol.act(_obs(store), Pose(np.array([0.05, 0.0, 0.03])), 0.0)
+        pol.act(recorded_observation(store, 0), Pose(np.array([0.05, 0.0, 0.03])), 0.0)
 
 
 def test_checkpoint_for_another_encoder_or_schema_is_refused(trained, tmp_path):
@@ -251,7 +233,7 @@ def test_half_precision_export_is_half_the_size_and_acts_alike(store, tmp_path):
     train(store, "2d", tmp_path / "b", cfg, TrainConfig(**tc, export_fp16=True), progress=False)
     sa, sb = ((tmp_path / d / POLICY).stat().st_size for d in "ab")
     assert sb < 0.6 * sa
-    obs, pose = _obs(store), Pose(np.array([0.05, 0.0, 0.03]))
+    obs, pose = recorded_observation(store, 0), Pose(np.array([0.05, 0.0, 0.03]))
     ca = DiffusionPolicy.from_checkpoint(tmp_path / "a" / POLICY, seed=1).act(obs, pose, 0.0)
     cb = DiffusionPolicy.from_checkpoint(tmp_path / "b" / POLICY, seed=1).act(obs, pose, 0.0)
     pa = np.array([t.pose.position for t in ca.targets])

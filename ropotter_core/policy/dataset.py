@@ -171,3 +171,21 @@ def load_samples(
         n_episodes=int(episodes.size),
         dataset_hash=h.hexdigest(),
     )
+
+
+def recorded_observation(path: str | Path, row: int):
+    """The ``Observation`` recorded at tick ``row`` of the store (every representation the encoders read),
+    to feed a policy exactly what it was trained on (benchmarks, tests, offline checks)."""
+    from ropotter_core.types import Observation
+
+    data = _open(path)["data"]
+    n = int(data["t"].shape[0])
+    if not 0 <= row < n:
+        raise ValueError(f"dataset {path}: row {row} is outside its {n} ticks")
+    return Observation(
+        points=data["point_cloud"][row],
+        t=float(data["t"][row]),
+        cross_section=data["cross_section"][row],
+        cross_section_mask=data["cross_section_mask"][row],
+        mesh_vertices=data["mesh_vertices"][row][data["mesh_mask"][row]],
+    )
