@@ -166,14 +166,39 @@ def test_replayed_stream_matches_the_previous_dense_pipeline(recorded_frames):
         assert {k: d.xy.tobytes() for k, d in a.detections.items()} == {k: d.xy.tobytes() for k, d in b.detections.items()}
 
 
-def test_replay_with_the_estimator_overlapped_is_identical():
-    """replay_episode's estimator thread gives exactly the sequential replay's report."""
-    from ropotter_core.data.replay import replay_episode
+def test_split_then_process_split_is_process_bit_for_bit():
+    """What replay's worker process does (``split``, pickled across, then ``process_split``) gives
+    exactly ``process``: every frame of the CI session plus bad ones (a repeat, one out of order, a
+    NaN calibration, an empty depth image) and the merged observations."""
+    import pickle
+    from dataclasses import replace as dc_replace
+
+    from ropotter_core.data.replay import _frame_stream
     from ropotter_core.data.store import EpisodeStore
 
-    a = replay_episode(EpisodeStore.open(SESSION), 0, overlap=True)
-    b = replay_episode(EpisodeStore.open(SESSION), 0, overlap=False)
-    assert a.identical and b.identical and a.diffs == b.diffs and a.n_obs_replayed == b.n_obs_replayed >= 2
+    frames = [(fr, pose) for _, _, fr, pose in _frame_stream(EpisodeStore.open(SESSION), 0)]
+    bad_T = frames[7][0].T_W_C.copy()
+    bad_T[0, 0] = np.nan
+    stream = frames[:10] + [frames[9], frames[3]] + frames[10:20]
+    stream += [(dc_replace(frames[20][0], T_W_C=bad_T), frames[20][1]),
+               (dc_replace(frames[21][0], depth=np.zeros_like(frames[21][0].depth)), frames[21][1])] + frames[22:]
+    a, b = Perception(), Perception()
+    n_obs = 0
+    for fr, pose in stream:
+        ra = a.process(fr, pose)
+        rb = b.process_split(pickle.loads(pickle.dumps(b.split(fr, pose))), pose)
+        assert (ra.angle, ra.markers, ra.accepted, ra.flags, ra.n_points) == (rb.angle, rb.markers, rb.accepted, rb.flags, rb.n_points)
+        assert ra.clay_points.tobytes() == rb.clay_points.tobytes()
+        assert {k: d.xy.tobytes() for k, d in ra.detections.items()} == {k: d.xy.tobytes() for k, d in rb.detections.items()}
+        assert (ra.observation is None) == (rb.observation is None)
+        if ra.observation is not None:
+            n_obs += 1
+            oa, ob = ra.observation, rb.observation
+            assert oa.points.tobytes() == ob.points.tobytes() and oa.flags == ob.flags
+            assert oa.cross_section.tobytes() == ob.cross_section.tobytes() and oa.coverage == ob.coverage
+    assert n_obs >= 2 and a.n_rejected == b.n_rejected >= 4
+    with pytest.raises(ValueError, match="finger_pose"):
+        b.split(frames[0][0], "not a pose")
 
 
 @pytest.mark.parametrize("seed", range(4))

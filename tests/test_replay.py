@@ -51,6 +51,39 @@ def test_replay_fails_when_outputs_drift(recorded, tmp_path):
     d[20] = np.where(img > 0, img + 30, 0).astype(np.uint16)  # 3 mm deeper in one top frame
     r = replay_episode(EpisodeStore.open(p), 0)
     assert not r.identical and r.diffs["points"] > 0
+    # the worker-process path and the serial reference see the same drift, to the last bit
+    a, b = (replay_episode(EpisodeStore.open(p), 0, overlap=o) for o in (True, False))
+    assert (a.extra["replay_path"], b.extra["replay_path"]) == ("process", "serial")
+    assert a.diffs == b.diffs and a.diffs["points"] > 0
+
+
+def _same_report(a, b) -> None:
+    timing = {"wall_s", "realtime_factor", "replay_path", "worker_cpu_s"}
+    da, db = ({k: v for k, v in r.as_dict().items() if k not in timing} for r in (a, b))
+    assert da == db
+
+
+def test_worker_process_and_serial_replays_give_the_same_report(recorded):
+    a = replay_episode(EpisodeStore.open(recorded), 0, overlap=True)
+    b = replay_episode(EpisodeStore.open(recorded), 0, overlap=False)
+    assert a.extra["replay_path"] == "process" and b.extra["replay_path"] == "serial"
+    assert a.extra["worker_cpu_s"] > 0 and a.identical
+    _same_report(a, b)
+    c = replay_episode(EpisodeStore.open(recorded), 0, overlap=True)  # the worker is reused
+    _same_report(a, c)
+
+
+def test_a_worker_error_surfaces_in_the_replaying_process(recorded, tmp_path):
+    import shutil
+
+    p = tmp_path / "late_corrupt.zarr"
+    shutil.copytree(recorded, p)
+    (p / "frames" / "episode_0" / "top" / "depth" / "3.0.0").write_bytes(b"not a blosc chunk")
+    for overlap in (True, False):
+        with pytest.raises(ValueError, match=r"frames/episode_0/top/depth.*3\.0\.0"):
+            replay_episode(EpisodeStore.open(p), 0, overlap=overlap)
+    r = replay_episode(EpisodeStore.open(recorded), 0, overlap=True)  # a fresh worker takes over
+    assert r.extra["replay_path"] == "process" and r.identical
 
 
 def test_replay_cli_json_and_observation_mode(recorded, tmp_path, capsys):
@@ -176,9 +209,10 @@ def test_frames_of_older_codecs_read_and_replay_identically(recorded, tmp_path):
             assert np.array_equal(c, g[f"frames/episode_0/{cam}/color"][a:b])
     small = st.read_frames(0, "top", ["t", "T_W_C", "finger_pose"])
     assert np.array_equal(small["T_W_C"], g["frames/episode_0/top/T_W_C"][...])
-    r = replay_episode(st, 0)
+    r = replay_episode(st, 0, overlap=True)
     assert r.identical, r.diffs
     assert r.n_frames == st.episodes[0]["n_frames"]
+    assert r.extra["replay_path"] == "serial"  # the side camera's layout is read through zarr
 
 
 def test_a_missing_frame_chunk_names_the_file_and_key(recorded, tmp_path):

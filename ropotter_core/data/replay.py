@@ -23,7 +23,7 @@ import numpy as np
 from ropotter_core.data.store import EpisodeStore
 from ropotter_core.types import CameraFrame, CameraIntrinsics, Observation, Pose
 
-BATCH = 64  # frames decoded per read (a multiple of the store's 8-frame chunks)
+BATCH = 64  # frames read per call where a layout must go through zarr
 
 
 @dataclass(frozen=True)
@@ -64,47 +64,108 @@ def _pose(v: np.ndarray) -> Pose | None:
     return None if not np.all(np.isfinite(v)) else Pose(v[:3], v[3:])
 
 
-def _frame_stream(store: EpisodeStore, k: int):
-    """Yield (seq, tick, CameraFrame, finger Pose | None) over all cameras in recorded order.
+@dataclass(frozen=True)
+class FrameJob:
+    """One episode's frames in recorded order, as plain arrays and chunk readers: everything a
+    worker process needs to read and split them (picklable; no store, no zarr)."""
 
-    Images are read ``BATCH`` frames per zarr call, and the next batch of each camera is read by a
-    background thread while perception works on the current one (file reads and blosc decoding
-    release the GIL), so decoding overlaps perception instead of adding to it.
-    """
-    from concurrent.futures import ThreadPoolExecutor
+    cameras: tuple[str, ...]
+    intrinsics: tuple[CameraIntrinsics, ...]
+    depth_scale: tuple[float, ...]
+    small: tuple[dict[str, np.ndarray], ...]  # per camera: seq, tick, t, index, T_W_C, finger_pose
+    order: np.ndarray  # (n, 3) int64 rows (seq, camera, row), ascending seq
+    readers: tuple[Any, ...] | None  # per camera (depth, colour) ChunkReaders; None: through the store
 
+
+def _frame_job(store: EpisodeStore, k: int) -> FrameJob:
     cams = store.frame_cameras(k)
-    heads = []
+    intr, scale, small, readers = [], [], [], []
     for cam in cams:
-        g = store.frames_group(k, cam)
-        a = dict(g.attrs)
+        a = store.frame_attrs(k, cam)
         K = a["intrinsics"]
-        intr = CameraIntrinsics(int(K["width"]), int(K["height"]), K["fx"], K["fy"], K["cx"], K["cy"])
-        small = store.read_frames(k, cam, ["seq", "tick", "t", "index", "T_W_C", "finger_pose"])
-        heads.append((cam, g, intr, float(a["depth_scale"]), small))
-    order = sorted((int(s), ci, j) for ci, h in enumerate(heads) for j, s in enumerate(h[4]["seq"]))
+        intr.append(CameraIntrinsics(int(K["width"]), int(K["height"]), K["fx"], K["fy"], K["cx"], K["cy"]))
+        scale.append(float(a["depth_scale"]))
+        small.append(store.read_frames(k, cam, ["seq", "tick", "t", "index", "T_W_C", "finger_pose"]))
+        readers.append(store.frame_readers(k, cam))
+    order = [(int(q), ci, j) for ci, sm in enumerate(small) for j, q in enumerate(sm["seq"])]
+    order = np.array(sorted(order), dtype=np.int64).reshape(-1, 3)
+    return FrameJob(tuple(cams), tuple(intr), tuple(scale), tuple(small), order,
+                    None if None in readers else tuple(readers))
 
-    def read(ci: int, start: int) -> tuple[int, np.ndarray, np.ndarray]:
-        depth, color = store.read_frame_images(k, heads[ci][0], start, start + BATCH)
-        return start, depth, color
 
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="replay-frames") as pool:
-        ahead: dict[int, Any] = {ci: pool.submit(read, ci, 0) for ci in range(len(heads))}
-        cur: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
-        for seq, ci, j in order:
-            cam, _, intr, scale, small = heads[ci]
-            start, depth, color = cur.get(ci, (-1, None, None))
-            if depth is None or not (start <= j < start + len(depth)):
-                start, depth, color = ahead[ci].result()
-                if not (start <= j < start + len(depth)):  # frames out of camera order: read directly
-                    start, depth, color = read(ci, j)
-                cur[ci] = (start, depth, color)
-                if start + len(depth) < len(small["seq"]):
-                    ahead[ci] = pool.submit(read, ci, start + len(depth))
-            pose = small["finger_pose"][j]
-            fr = CameraFrame(cam, depth[j - start], scale, color[j - start], intr, small["T_W_C"][j],
-                             float(small["t"][j]), int(small["index"][j]))
-            yield seq, int(small["tick"][j]), fr, _pose(pose)
+class _Rows:
+    """Rows of a chunked array, one decoded block (a chunk, or ``BATCH`` rows through zarr) at a time."""
+
+    def __init__(self, load, step: int) -> None:
+        self.load, self.step = load, step  # load(start) -> (block, rows in it)
+        self.start, self.n, self.block = -1, 0, None
+
+    def at(self, j: int) -> tuple[Any, int]:
+        """(the block holding row j, j's offset in it)."""
+        if not (self.start <= j < self.start + self.n):
+            self.start = j // self.step * self.step
+            self.block, self.n = self.load(self.start)
+        return self.block, j - self.start
+
+
+def _poses():
+    """``_pose`` for a stream of rows, reusing the last Pose while the row repeats (the cameras of a
+    tick share the finger pose; a Pose is frozen, and building one costs ~50 us)."""
+    last: list[Any] = [None, None]
+
+    def get(v: np.ndarray) -> Pose | None:
+        b = v.tobytes()
+        if b != last[0]:
+            last[0], last[1] = b, _pose(v)
+        return last[1]
+
+    return get
+
+
+def _job_frames(job: FrameJob, store: EpisodeStore | None = None, k: int = 0):
+    """Yield (seq, tick, CameraFrame, finger Pose | None) in recorded order; the images are views
+    into decoded chunks (each chunk is decoded once, when its first frame is due)."""
+    def image(ci: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        src = rows[ci]
+        if isinstance(src, tuple):
+            (d, i), (c, i2) = src[0].at(j), src[1].at(j)
+            return d[i], c[i2]
+        (d, c), i = src.at(j)
+        return d[i], c[i]
+
+    rows: list[Any] = []
+    for ci, cam in enumerate(job.cameras):
+        if job.readers is not None:
+            rows.append(tuple(_Rows(lambda s, r=r: (r.chunk(s // r.rows), r.rows), r.rows) for r in job.readers[ci]))
+        else:
+            def load(s: int, cam: str = cam) -> tuple[tuple[np.ndarray, np.ndarray], int]:
+                d, c = store.read_frame_images(k, cam, s, s + BATCH)
+                return (d, c), len(d)
+
+            rows.append(_Rows(load, BATCH))
+    pose = _poses()
+    for seq, ci, j in job.order.tolist():
+        sm = job.small[ci]
+        depth, color = image(ci, j)
+        fr = CameraFrame(job.cameras[ci], depth, job.depth_scale[ci], color, job.intrinsics[ci], sm["T_W_C"][j],
+                         float(sm["t"][j]), int(sm["index"][j]))
+        yield seq, int(sm["tick"][j]), fr, pose(sm["finger_pose"][j])
+
+
+def _split_stream(job: FrameJob, w: Any, config: Any):
+    """Yield (seq, tick, FrameSplit, finger Pose | None) in recorded order, split by worker ``w``."""
+    splits = w.splits(job, config)
+    pose = _poses()
+    for seq, ci, j in job.order.tolist():
+        sm = job.small[ci]
+        yield seq, int(sm["tick"][j]), next(splits), pose(sm["finger_pose"][j])
+    for _ in splits:
+        raise RuntimeError("the replay worker sent more frames than the episode holds")
+
+
+def _frame_stream(store: EpisodeStore, k: int):
+    """Yield (seq, tick, CameraFrame, finger Pose | None) over all cameras in recorded order."""
+    yield from _job_frames(_frame_job(store, k), store, k)
 
 
 def _recorded_obs(store: EpisodeStore, k: int) -> dict[str, np.ndarray]:
@@ -137,14 +198,16 @@ def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
 
 def replay_episode(
     store: EpisodeStore, k: int = 0, policy: Any = None, estimator: bool = True, finger: Any = None,
-    progress: bool = False, frames: bool = True, overlap: bool = True,
+    progress: bool = False, frames: bool = True, overlap: bool | None = None,
 ) -> ReplayReport:
     """Replay episode ``k`` of ``store`` headless and deterministically; see the module docstring.
 
     ``frames`` False replays the recorded observations (estimator and policy only) even where raw
-    frames were recorded. ``overlap`` (frames mode) runs the estimator and the policy on one worker
-    thread, in observation order, while perception goes on with the next frames (NumPy and SciPy
-    release the GIL in their heavy loops); the results are the same as without it.
+    frames were recorded. ``overlap`` (frames mode) True: a second process reads, decodes and splits
+    the frames (``split_worker``) while this one tracks, merges and runs the estimator and the
+    policy; False: all of it here, in turn (the reference path); None (default): the second process
+    whenever this process may use two CPUs. Both give the same report; ``extra["replay_path"]``
+    says which ran ("process" or "serial"; serial too where frames must be read through zarr).
     """
     from ropotter_core.perception import Perception, PerceptionConfig
     from ropotter_core.session import MeshTracker
@@ -185,32 +248,27 @@ def replay_episode(
 
         bar = tqdm(total=None, desc=f"replay episode {ep.index}", unit="frame")
     t0 = time.perf_counter()
+    path = ""
     if mode == "frames":
-        from concurrent.futures import ThreadPoolExecutor
+        from ropotter_core.data import split_worker
 
         perc = Perception(PerceptionConfig(finger=finger))
+        job = _frame_job(store, k)
+        w = None
+        if (split_worker.usable() if overlap is None else overlap) and job.readers is not None:
+            w = split_worker.worker()
+        path = "serial" if w is None else "process"
         last_tick = None
-        worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="replay-estimator") if overlap else None
-        pending = []
-        try:
-            for _, tick, fr, pose in _frame_stream(store, k):
-                if last_tick is not None and tick != last_tick:
-                    angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
-                last_tick = tick
-                res = perc.process(fr, pose)
-                n_frames += 1
-                if bar is not None:
-                    bar.update(1)
-                if res.observation is not None:
-                    if worker is None:
-                        on_obs(res.observation, tick)
-                    else:  # one worker: the estimator sees the observations in order
-                        pending.append(worker.submit(on_obs, res.observation, tick))
-            for f in pending:
-                f.result()  # re-raises an estimator or policy error here
-        finally:
-            if worker is not None:
-                worker.shutdown(wait=True)
+        for _, tick, item, pose in (_job_frames(job, store, k) if w is None else _split_stream(job, w, perc.config)):
+            if last_tick is not None and tick != last_tick:
+                angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
+            last_tick = tick
+            res = perc.process(item, pose) if w is None else perc.process_split(item, pose)
+            n_frames += 1
+            if bar is not None:
+                bar.update(1)
+            if res.observation is not None:
+                on_obs(res.observation, tick)
         if last_tick is not None:
             angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
     else:
@@ -246,7 +304,9 @@ def replay_episode(
         diffs["wheel_angle"] = float(angle_diff)
     t = ticks["t"]
     session_s = float(t[-1] - t[0]) if len(t) > 1 else 0.0
-    extra = {}
+    extra: dict[str, Any] = {"replay_path": path} if path else {}
+    if path == "process":
+        extra["worker_cpu_s"] = w.last_cpu_s
     if act_err:
         extra["policy_first_action_vs_recorded_mm_mean"] = float(np.mean(act_err) * 1e3)
     return ReplayReport(ep.index, mode, n_frames, n_rec, len(replayed), diffs, session_s, wall,

@@ -267,12 +267,12 @@ class EpisodeStore:
     def read_ticks(self, k: int, keys: list[str] | tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         ep = self.episode(k)
         keys = keys or self.tick_keys()
-        return {key: self._read(f"data/{key}", ep.rows) for key in keys}
+        return {key: self._read_rows(f"data/{key}", ep.rows.start, ep.rows.stop) for key in keys}
 
     def read_obs(self, k: int, keys: list[str] | tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         ep = self.episode(k)
         keys = keys or list(schema.OBS_KEYS)
-        return {key: self._read(f"obs/{key}", ep.obs_rows) for key in keys}
+        return {key: self._read_rows(f"obs/{key}", ep.obs_rows.start, ep.obs_rows.stop) for key in keys}
 
     def frame_cameras(self, k: int) -> list[str]:
         """Cameras with raw frames in episode k (empty when recorded with frames off)."""
@@ -280,6 +280,19 @@ class EpisodeStore:
         if g not in self.root:
             return []
         return sorted(name for name, _ in self.root[g].groups())
+
+    def frame_attrs(self, k: int, camera: str) -> dict[str, Any]:
+        """One camera's frame attributes (intrinsics, depth scale, ...): read from the group's
+        ``.zattrs`` file when there is one (a zarr call costs ~1 ms), else through zarr."""
+        import json
+
+        key = f"frames/episode_{self.episode(k).index}/{camera}"
+        if self.direct_reads and (self.path / key / ".zgroup").is_file():
+            try:
+                return dict(json.loads((self.path / key / ".zattrs").read_text()))
+            except (OSError, ValueError):
+                pass
+        return dict(self.frames_group(k, camera).attrs)
 
     def frames_group(self, k: int, camera: str):
         key = f"frames/episode_{self.episode(k).index}/{camera}"
@@ -296,47 +309,41 @@ class EpisodeStore:
         return {key: self._read(f"{prefix}/{key}", sl) for key in keys}
 
     def read_frame_images(self, k: int, camera: str, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
-        """Depth and colour images ``start:stop`` of one camera (what replay reads, batch by batch).
+        """Depth and colour images ``start:stop`` of one camera.
 
         zarr spends about 1 ms of Python and event-loop overhead per call and chunk, ten times what
-        decoding a frame costs, so format-2 frame arrays in the layout we write (C order, no filters,
-        chunked along the frame axis only) are read by decoding their chunk files directly with the
-        codec named in their metadata; anything else goes through zarr.
+        decoding a frame costs, so format-2 arrays in the layout we write (C order, no filters,
+        chunked along the first axis only) are read by decoding their chunk files directly with the
+        codec named in their metadata (``ChunkReader``); anything else goes through zarr.
         """
         prefix = f"frames/episode_{self.episode(k).index}/{camera}"
         if f"{prefix}/depth" not in getattr(self, "_direct", {}):
             self.frames_group(k, camera)  # a clear error when the camera has no frames
         return tuple(self._read_rows(f"{prefix}/{key}", start, stop) for key in ("depth", "color"))
 
-    def _read_rows(self, key: str, start: int, stop: int | None) -> np.ndarray:
-        """Rows ``start:stop`` of ``key`` (decoding chunk files directly where ``_direct_layout`` allows)."""
+    def frame_readers(self, k: int, camera: str) -> tuple[ChunkReader, ChunkReader] | None:
+        """Chunk readers for one camera's depth and colour images (picklable: replay hands them to a
+        worker process), or None when a layout must go through zarr or ``direct_reads`` is off."""
+        prefix = f"frames/episode_{self.episode(k).index}/{camera}"
+        out = tuple(self._reader(f"{prefix}/{key}") for key in ("depth", "color"))
+        return None if None in out else out  # type: ignore[return-value]
+
+    def _reader(self, key: str) -> ChunkReader | None:
         if not self.direct_reads:
-            return self._read(key, slice(start, stop))
+            return None
         direct = getattr(self, "_direct", None)
         if direct is None or self.writable:  # a writable store changes under us: look again every time
             direct = self._direct = {}
         if key not in direct:
-            direct[key] = _direct_layout(self.path / key / ".zarray", self._array(key))
-        layout = direct[key]
-        if layout is None:
+            direct[key] = ChunkReader.open(self.path, key)
+        return direct[key]
+
+    def _read_rows(self, key: str, start: int, stop: int | None) -> np.ndarray:
+        """Rows ``start:stop`` of ``key`` (decoding chunk files directly where ``ChunkReader`` can)."""
+        reader = self._reader(key)
+        if reader is None:
             return self._read(key, slice(start, stop))
-        codec, rows, shape, dtype, sep = layout
-        start, stop = max(0, int(start)), shape[0] if stop is None else min(shape[0], int(stop))
-        if stop <= start:
-            return np.empty((0, *shape[1:]), dtype=dtype)
-        out = np.empty((stop - start, *shape[1:]), dtype=dtype)
-        for c in range(start // rows, (stop - 1) // rows + 1):
-            name = sep.join([str(c)] + ["0"] * (len(shape) - 1))
-            try:
-                raw = (self.path / key / name).read_bytes()
-                block = np.frombuffer(codec.decode(raw), dtype=dtype).reshape((rows, *shape[1:]))
-            except FileNotFoundError:
-                block = np.zeros((rows, *shape[1:]), dtype=dtype)  # never written: the fill value
-            except Exception as e:
-                raise StoreError(f"{self.path}: key '{key}' chunk {name} unreadable ({type(e).__name__}: {e})") from None
-            lo, hi = max(start, c * rows), min(stop, (c + 1) * rows)
-            out[lo - start: hi - start] = block[lo - c * rows: hi - c * rows]
-        return out
+        return reader.rows_between(start, stop)
 
     def size_bytes(self, sub: str = "") -> int:
         p = self.path / sub if sub else self.path
@@ -668,29 +675,96 @@ class StagingEpisode:
         self.store._reopen()
 
 
-def _direct_layout(meta_file: Path, arr) -> tuple | None:
-    """(codec, rows per chunk, shape, dtype, separator) when a format-2 array's chunk files can be
-    decoded directly (C order, no filters, zero fill, chunked along axis 0 only); else None."""
-    import json
+_FILLS = {"NaN": np.nan, "Infinity": np.inf, "-Infinity": -np.inf}
 
-    import numcodecs
 
-    try:
-        meta = json.loads(meta_file.read_text())
-    except (OSError, ValueError):
-        return None
-    shape, chunks = tuple(meta.get("shape", ())), tuple(meta.get("chunks", ()))
-    ok = (meta.get("zarr_format") == 2 and meta.get("order") == "C" and not meta.get("filters")
-          and meta.get("compressor") and meta.get("fill_value") in (0, None) and len(shape) == len(chunks) >= 1
-          and tuple(chunks[1:]) == tuple(shape[1:]) and tuple(arr.shape) == shape)
-    if not ok:
-        return None
-    try:
-        codec = numcodecs.get_codec(dict(meta["compressor"]))
-        dtype = np.dtype(meta["dtype"])
-    except Exception:
-        return None
-    return codec, int(chunks[0]), shape, dtype, meta.get("dimension_separator", ".")
+@dataclass(frozen=True)
+class ChunkReader:
+    """Rows of one format-2 array decoded straight from its chunk files, without zarr: C order, no
+    filters, chunked along the first axis only (every array we write). Picklable (no open files, the
+    codec by its config), so a replay worker process reads frames with it."""
+
+    store_path: Path
+    key: str
+    codec_config: dict
+    rows: int  # per chunk
+    shape: tuple[int, ...]
+    dtype: str
+    sep: str
+    fill: Any
+
+    @classmethod
+    def open(cls, store_path: Path, key: str) -> ChunkReader | None:
+        """The reader of ``key`` when its metadata (``.zarray``) allows one, else None."""
+        import json
+
+        try:
+            meta = json.loads((Path(store_path) / key / ".zarray").read_text())
+        except (OSError, ValueError):
+            return None
+        shape, chunks = tuple(meta.get("shape", ())), tuple(meta.get("chunks", ()))
+        fill = meta.get("fill_value")
+        fill = _FILLS.get(fill, fill) if isinstance(fill, str) else fill
+        ok = (meta.get("zarr_format") == 2 and meta.get("order") == "C" and not meta.get("filters")
+              and meta.get("compressor") and len(shape) == len(chunks) >= 1
+              and tuple(chunks[1:]) == tuple(shape[1:]) and (fill is None or isinstance(fill, bool | int | float)))
+        if not ok:
+            return None
+        try:
+            dtype = np.dtype(meta["dtype"])
+            if dtype.hasobject:
+                return None
+            cls._codec(dict(meta["compressor"]))
+            np.array(0 if fill is None else fill).astype(dtype)
+        except Exception:
+            return None
+        return cls(Path(store_path), key, dict(meta["compressor"]), int(chunks[0]), shape, dtype.str,
+                   meta.get("dimension_separator", "."), 0 if fill is None else fill)
+
+    @staticmethod
+    def _codec(config: dict):
+        import numcodecs
+
+        return numcodecs.get_codec(dict(config))
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.shape[0] // self.rows)
+
+    def chunk(self, c: int) -> np.ndarray:
+        """Chunk ``c`` as a (rows, ...) array (read-only; an unwritten chunk holds the fill value)."""
+        codec = self.__dict__.get("_codec_obj")
+        if codec is None:  # cached on the instance: decoding needs no lookup per chunk
+            codec = self._codec(self.codec_config)
+            object.__setattr__(self, "_codec_obj", codec)
+        name = self.sep.join([str(c)] + ["0"] * (len(self.shape) - 1))
+        try:
+            raw = (self.store_path / self.key / name).read_bytes()
+            return np.frombuffer(codec.decode(raw), dtype=self.dtype).reshape((self.rows, *self.shape[1:]))
+        except FileNotFoundError:
+            return np.full((self.rows, *self.shape[1:]), self.fill, dtype=self.dtype)
+        except Exception as e:
+            raise StoreError(f"{self.store_path}: key '{self.key}' chunk {name} unreadable "
+                             f"({type(e).__name__}: {e})") from None
+
+    def rows_between(self, start: int, stop: int | None) -> np.ndarray:
+        """Rows ``start:stop`` (clipped to the array, as a slice would be), a new array."""
+        n = self.shape[0]
+        start, stop = min(max(0, int(start)), n), n if stop is None else min(n, int(stop))
+        if stop <= start:
+            return np.empty((0, *self.shape[1:]), dtype=self.dtype)
+        out = np.empty((stop - start, *self.shape[1:]), dtype=self.dtype)
+        for c in range(start // self.rows, (stop - 1) // self.rows + 1):
+            block = self.chunk(c)
+            lo, hi = max(start, c * self.rows), min(stop, (c + 1) * self.rows)
+            out[lo - start: hi - start] = block[lo - c * self.rows: hi - c * self.rows]
+        return out
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k != "_codec_obj"}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
 
 
 def _jsonable(x: Any) -> Any:

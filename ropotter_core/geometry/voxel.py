@@ -86,9 +86,14 @@ class VoxelSums:
         flat = ((i - lo[0]) * shape[1] + (j - lo[1])) * shape[2] + (k - lo[2])
         cnt = np.bincount(flat, weights=counts, minlength=n_cells)
         occ = np.flatnonzero(cnt)
+        # the sums go straight into the occupied voxels (rank of each point's cell among them): a
+        # (M,) bincount instead of three over the whole box, each point added in the same order
+        rank = np.empty(n_cells, np.intp)
+        rank[occ] = np.arange(len(occ))
+        inv = rank[flat]
         out = np.empty((len(occ), 3))
         for c in range(3):
-            out[:, c] = np.bincount(flat, weights=sums[:, c], minlength=n_cells)[occ]
+            out[:, c] = np.bincount(inv, weights=sums[:, c], minlength=len(occ))
         oi, rem = np.divmod(occ, shape[1] * shape[2])
         oj, ok = np.divmod(rem, shape[2])
         uk = ((oi + lo[0]) << (2 * _BITS)) | ((oj + lo[1]) << _BITS) | (ok + lo[2])

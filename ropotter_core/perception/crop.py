@@ -115,17 +115,22 @@ def inside_revolved_finger(
     s = np.linspace(0.0, 1.0, n_samples)[:, None]
     axis = a + s * (b - a)
     centres = np.column_stack([np.hypot(axis[:, 0], axis[:, 1]), axis[:, 2]])
-    rz = np.column_stack([np.hypot(points[:, 0], points[:, 1]), points[:, 2]])
+    p = np.asarray(points)
+    r, z = np.hypot(p[:, 0], p[:, 1]), p[:, 2]
     grow = finger.radius + margin
     lo, hi = centres.min(axis=0) - grow, centres.max(axis=0) + grow
-    cand = np.flatnonzero(np.all((rz >= lo) & (rz <= hi), axis=1))
+    cand = np.flatnonzero((r >= lo[0]) & (r <= hi[0]) & (z >= lo[1]) & (z <= hi[1]))
     out = np.zeros(len(points), dtype=bool)
     if len(cand) > 64:  # only points a k-d tree finds near a disc (a hair beyond it: exact after)
         from scipy.spatial import cKDTree
 
-        dist, _ = cKDTree(centres).query(rz[cand], distance_upper_bound=grow * (1 + 1e-6) + 1e-12)
+        rz = np.empty((len(cand), 2))
+        rz[:, 0], rz[:, 1] = r[cand], z[cand]
+        dist, _ = cKDTree(centres).query(rz, distance_upper_bound=grow * (1 + 1e-6) + 1e-12)
         cand = cand[np.isfinite(dist)]
-    if len(cand):
-        d2 = ((rz[cand, None, :] - centres[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+    if len(cand):  # squared distance to the nearest disc centre: dr^2 + dz^2, as a sum over (r, z)
+        dr = r[cand, None] - centres[None, :, 0]
+        dz = z[cand, None] - centres[None, :, 1]
+        d2 = (dr * dr + dz * dz).min(axis=1)
         out[cand] = d2 < grow**2
     return out

@@ -72,6 +72,20 @@ class FrameResult:
 _EMPTY = np.empty((0, 3))
 
 
+@dataclass(frozen=True)
+class FrameSplit:
+    """What ``Perception.split`` made of one frame: cropped clay (N, 3) in W at the frame's time and
+    the marker detections, or ``reject`` ("non_finite", "empty") for a frame that cannot be used."""
+
+    t: float
+    camera_id: str
+    index: int
+    n_returns: int  # valid depth returns
+    clay: np.ndarray
+    detections: dict[str, MarkerDetection]
+    reject: str | None = None
+
+
 def _xyz(rx: np.ndarray, ry: np.ndarray, o: np.ndarray, idx: np.ndarray, d: np.ndarray, zw: np.ndarray) -> np.ndarray:
     """(N, 3) points at depths ``d`` (float32) along rays ``idx`` with heights ``zw``, as RayCache.xyz."""
     pts = np.empty((len(idx), 3))
@@ -230,6 +244,14 @@ class Perception:
     # ------------------------------------------------------------------ entry points
     def process(self, frame: CameraFrame, finger_pose: Pose | None) -> FrameResult:
         """One camera frame with the finger pose at the frame's time (None: no finger in view)."""
+        return self.process_split(self.split(frame, finger_pose), finger_pose)
+
+    def split(self, frame: CameraFrame, finger_pose: Pose | None) -> FrameSplit:
+        """The stateless half of ``process``: the frame's cropped clay and its marker detections.
+
+        It reads no tracking state (only per-camera caches that depend on the calibration alone), so
+        another process can run it ahead on later frames while this one tracks and merges
+        (``data.replay``); ``process_split`` then gives exactly what ``process`` would."""
         if not isinstance(frame, CameraFrame):
             raise ValueError(f"frame must be a CameraFrame, got {type(frame).__name__}")
         depth, color = np.asarray(frame.depth), np.asarray(frame.color)
@@ -239,17 +261,26 @@ class Perception:
             )
         if np.shape(frame.T_W_C) != (4, 4):
             raise ValueError(f"frame T_W_C must be 4x4, got shape {np.shape(frame.T_W_C)}")
-        pre = self._precheck(frame.t, finger_pose, frame.camera_id, frame.index)
-        if pre is not None:
-            return pre
+        if finger_pose is not None and not isinstance(finger_pose, Pose):
+            raise ValueError(f"finger_pose must be a Pose or None, got {type(finger_pose).__name__}")
         if not (np.all(np.isfinite(frame.T_W_C)) and np.isfinite(frame.depth_scale)):
-            return self._rejected(
-                "non_finite", frame.t, frame.camera_id, frame.index, int(np.count_nonzero(depth))
-            )
+            return FrameSplit(frame.t, frame.camera_id, frame.index, int(np.count_nonzero(depth)),
+                              _EMPTY, {}, "non_finite")
         clay, markers, n_valid = self._split_frame(frame, finger_pose)
         if n_valid == 0:
-            return self._rejected("empty", frame.t, frame.camera_id, frame.index, 0)
-        return self._process(clay, markers, frame.t, finger_pose, frame.camera_id, frame.index, n_valid)
+            return FrameSplit(frame.t, frame.camera_id, frame.index, 0, _EMPTY, {}, "empty")
+        return FrameSplit(frame.t, frame.camera_id, frame.index, n_valid, clay,
+                          centroids(markers, self.config.markers))
+
+    def process_split(self, split: FrameSplit, finger_pose: Pose | None) -> FrameResult:
+        """The stateful half of ``process`` (time checks, angle tracking, revolution merge), in time order."""
+        s = split
+        pre = self._precheck(s.t, finger_pose, s.camera_id, s.index)
+        if pre is not None:
+            return pre
+        if s.reject is not None:
+            return self._rejected(s.reject, s.t, s.camera_id, s.index, s.n_returns)
+        return self._track(s.clay, s.detections, s.t, finger_pose, s.camera_id, s.index, s.n_returns)
 
     def process_points(
         self,
@@ -304,9 +335,20 @@ class Perception:
         index: int,
         n_returns: int,
     ) -> FrameResult:
-        cfg = self.config
+        return self._track(clay, centroids(markers, self.config.markers), t, finger_pose, camera_id, index,
+                           n_returns)
+
+    def _track(
+        self,
+        clay: np.ndarray,
+        detections: dict[str, MarkerDetection],
+        t: float,
+        finger_pose: Pose | None,
+        camera_id: str,
+        index: int,
+        n_returns: int,
+    ) -> FrameResult:
         self.n_frames += 1
-        detections = centroids(markers, cfg.markers)
         est: AngleEstimate = self.tracker.update(detections, float(t))
         self.last_t = float(t)
         if camera_id:

@@ -217,7 +217,7 @@ class RevolutionMerger:
             pts = pts[np.arange(cfg.n_points) % len(pts)]
         az = np.arctan2(dense[:, 1], dense[:, 0])
         bins = np.floor((az + np.pi) / TWO_PI * cfg.coverage_bins).astype(int) % cfg.coverage_bins
-        coverage = len(np.unique(bins)) / cfg.coverage_bins
+        coverage = np.count_nonzero(np.bincount(bins, minlength=cfg.coverage_bins)) / cfg.coverage_bins
         if coverage < cfg.min_coverage:
             flags.append("low_coverage")
         cs = cross_section(dense, size=cfg.cs_size)

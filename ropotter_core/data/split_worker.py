@@ -1,0 +1,166 @@
+"""A second process for replay: it reads and decodes an episode's frames and runs the stateless half
+of perception on them (``Perception.split``: crop, clay points, marker centroids), while the replaying
+process tracks the angle, merges revolutions and runs the estimator on what it sends back.
+
+Why a process and not a thread: the per-frame work is ~0.5 ms of many short NumPy calls, which hold
+the GIL most of the time; a thread next to the estimator gained nothing measurable. The split is
+where the work divides about evenly (decode + split ~45 %, tracking + merge + estimator ~55 % of a
+serial replay) and where the data crossing is small (a frame's ~2k clay points and two centroids,
+~50 kB, instead of its 380 kB of images).
+
+The worker is forked once and reused by later replays of the same process (a fork costs ~15 ms, a
+spawned interpreter ~0.5 s of imports); it never touches zarr (chunk files are read by
+``store.ChunkReader``), and it dies with its parent (daemon). Results travel in recorded order
+through a pipe; a sender thread in the worker keeps it running ahead while the parent is busy with
+a merge or an estimator step. The parent consumes them exactly as ``Perception.process`` would have
+produced them (``Perception.process_split``), so the replay is the same bit for bit.
+"""
+
+from __future__ import annotations
+
+import atexit
+import multiprocessing as mp
+import os
+import pickle
+import threading
+import time
+from typing import Any
+
+_DONE = b"done:"  # + the job's CPU seconds in the worker (all its threads)
+
+
+def _serve(ctl, out, *parent_ends) -> None:
+    """The worker's loop: for each job, every frame's ``Perception.split`` in order, then a marker."""
+    import queue
+
+    for c in parent_ends:  # forked: without this the worker would keep its own pipes open (no EOF)
+        c.close()
+
+    import numcodecs
+
+    from ropotter_core.perception import Perception
+
+    numcodecs.blosc.use_threads = False  # blosc's global thread pool belongs to the parent
+    q: queue.SimpleQueue = queue.SimpleQueue()
+
+    def send() -> None:
+        while True:
+            b = q.get()
+            if b is None:
+                return
+            out.send_bytes(b)
+
+    sender = threading.Thread(target=send, name="replay-split-sender", daemon=True)
+    sender.start()
+    from ropotter_core.data.replay import _job_frames
+
+    while True:
+        try:
+            msg = ctl.recv()
+        except EOFError:
+            break
+        if msg is None:
+            break
+        job, config = msg
+        c0 = time.process_time()
+        try:
+            perc = Perception(config)
+            for _, _, fr, pose in _job_frames(job):
+                q.put(pickle.dumps(perc.split(fr, pose), protocol=pickle.HIGHEST_PROTOCOL))
+            q.put(_DONE + repr(time.process_time() - c0).encode())
+        except BaseException as e:  # the parent re-raises it
+            q.put(pickle.dumps(("error", e), protocol=pickle.HIGHEST_PROTOCOL))
+    q.put(None)
+    sender.join()
+
+
+class SplitWorker:
+    """The replay worker process: ``splits(job, config)`` yields each frame's ``FrameSplit`` in order."""
+
+    def __init__(self) -> None:
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        ctl_r, self._ctl = ctx.Pipe(duplex=False)
+        self._out, out_w = ctx.Pipe(duplex=False)
+        ends = (self._ctl, self._out) if ctx.get_start_method() == "fork" else ()
+        self.proc = ctx.Process(target=_serve, args=(ctl_r, out_w, *ends), name="ropotter-replay-split",
+                                daemon=True)
+        self.proc.start()
+        ctl_r.close()
+        out_w.close()
+        self.busy = False
+        self.last_cpu_s = float("nan")  # the last job's CPU time in the worker
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.is_alive()
+
+    def splits(self, job: Any, config: Any):
+        """Every frame's split, in the job's order. Abandoning the generator midway stops the worker
+        (its queue holds the rest of the episode); the next replay starts a fresh one."""
+        self.busy = True
+        finished = False
+        try:
+            self._ctl.send((job, config))
+            while True:
+                b = self._out.recv_bytes()
+                if b.startswith(_DONE):
+                    self.last_cpu_s = float(b[len(_DONE):])
+                    finished = True
+                    return
+                x = pickle.loads(b)
+                if isinstance(x, tuple):
+                    raise x[1]
+                yield x
+        finally:
+            self.busy = False
+            if not finished:
+                self.close(kill=True)
+
+    def close(self, kill: bool = False) -> None:
+        global _WORKER
+        if _WORKER is self:
+            _WORKER = None
+        if self.proc.is_alive() and not kill:
+            try:
+                self._ctl.send(None)
+            except OSError:
+                kill = True
+        if kill and self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(timeout=5)
+        self._ctl.close()
+        self._out.close()
+
+
+_WORKER: SplitWorker | None = None
+
+
+def worker() -> SplitWorker | None:
+    """The process's replay worker, started on first use (a fresh one if the last one died); None
+    while it is serving another replay of this process (that replay then runs serially)."""
+    global _WORKER
+    if _WORKER is not None and _WORKER.busy:
+        return None
+    if _WORKER is not None and not _WORKER.alive:
+        _WORKER.close(kill=True)
+    if _WORKER is None:
+        _WORKER = SplitWorker()
+    return _WORKER
+
+
+def _stop() -> None:
+    if _WORKER is not None:
+        _WORKER.close()
+
+
+def usable() -> bool:
+    """Whether a second process can help: at least two CPUs for this process, and not a daemon
+    (multiprocessing forbids daemonic processes, e.g. a replay_store pool worker, children)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        n = os.cpu_count() or 1
+    return n >= 2 and not mp.current_process().daemon
+
+
+atexit.register(_stop)
