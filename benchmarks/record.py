@@ -13,14 +13,20 @@ writer thread's compression overlaps it; ``commit_ms`` is the ``stop`` (moving s
 Ticks carry real sizes: 1,024-point observations every 8 ticks, and with frames two 320x240 RGB-D
 frames per tick taken from the simulated cell (so the compression sees real depth noise and colour).
 ``replay_realtime_factor`` replays a short session recorded by ``Session`` + ``Recorder`` with raw
-frames (perception + RoPotter-Mesh, nothing re-rendered): session seconds per wall second. Side by
-side on the same store (interleaved, best of three each): ``replay_realtime_factor_zarr_reader``
-reads the frames through zarr (the session-1 reader), and the ``replay_*_ms`` entries split one pass
-into its parts, each timed alone (frame decoding, perception per frame, the estimator per
-observation), which bound what replay can reach on one core: ``replay_ceiling_realtime_factor``.
-``replay_cpu_realtime_factor`` is the replay's factor in process CPU time (all threads: what one free
-core gives; on a shared, overloaded machine wall clock measures the neighbours) and
-``replay_perception_cpu_ms_per_frame`` perception's CPU time per frame.
+frames (perception + RoPotter-Mesh, nothing re-rendered): session seconds per wall second, on the
+default path (``replay_path``: "process" where two CPUs are free to this process: a worker process
+reads, decodes and splits the frames while this one tracks, merges and runs the estimator).
+Side by side on the same store (interleaved, best of three each): ``replay_realtime_factor_serial``
+(the one-process reference path, ``overlap=False``, and ``replay_speedup_vs_serial``),
+``replay_realtime_factor_zarr_reader`` (frames read through zarr, the session-1 reader, serial), and
+the ``replay_*_ms`` entries split one serial pass into its parts, each timed alone (frame decoding,
+perception per frame, the estimator per observation), which bound what one core can reach:
+``replay_ceiling_realtime_factor``. ``replay_cpu_realtime_factor`` is the serial replay's factor in
+CPU time (what one free core gives; on a shared, overloaded machine wall clock measures the
+neighbours); ``replay_parent_cpu_ms_per_session_s`` and ``replay_worker_cpu_ms_per_session_s`` are
+the two processes' CPU per session second on the split path, and
+``replay_two_core_ceiling_realtime_factor`` what two free cores would give (the busier one sets the
+pace). ``replay_perception_cpu_ms_per_frame`` is perception's CPU time per frame.
 ``replay_realtime_factor_observations`` replays the same episode's recorded observations through the
 estimator only (no perception).
 """
@@ -140,26 +146,41 @@ def _replay_factor(tmp: Path, seconds: float) -> dict:
     live = time.perf_counter() - t0
     rec.stop()
     out: dict = {}
-    # ours and the session-1 zarr reader, interleaved, best of three each (the machine is shared)
-    runs: dict[str, list] = {"ours": [], "zarr": [], "obs": []}
-    cpu: list[float] = []
+    # ours (the default: the worker-process split on a machine with two CPUs), the serial reference
+    # path (overlap=False: one process, as on one core) and the session-1 zarr reader, interleaved,
+    # best of three each (the machine is shared)
+    runs: dict[str, list] = {"ours": [], "serial": [], "zarr": [], "obs": []}
+    cpu: dict[str, list[float]] = {"ours": [], "serial": []}
     for _ in range(3):
-        c0 = time.process_time()
-        runs["ours"].append(rp.replay_episode(EpisodeStore.open(p), 0))
-        cpu.append(time.process_time() - c0)
+        for name, overlap in (("ours", None), ("serial", False)):
+            c0 = time.process_time()
+            runs[name].append(rp.replay_episode(EpisodeStore.open(p), 0, overlap=overlap))
+            # this process's CPU time (all its threads), plus the worker process's for the split path
+            cpu[name].append(time.process_time() - c0 + runs[name][-1].extra.get("worker_cpu_s", 0.0))
         ref_store = EpisodeStore.open(p)
         ref_store.direct_reads = False  # every frame read through zarr, as the session-1 reader did
         runs["zarr"].append(rp.replay_episode(ref_store, 0))
         runs["obs"].append(rp.replay_episode(EpisodeStore.open(p), 0, frames=False))
-    r, ref, ro = (max(v, key=lambda x: x.realtime_factor) for v in runs.values())
+    r, rs, ref, ro = (max(v, key=lambda x: x.realtime_factor) for v in runs.values())
     out["replay_realtime_factor"] = r.realtime_factor
-    # session seconds per second of this process's CPU time (all its threads): what one free core
-    # would give; on a shared, overloaded machine the wall-clock factor measures the neighbours
-    out["replay_cpu_realtime_factor"] = r.session_s / min(cpu)
+    out["replay_path"] = r.extra.get("replay_path")
+    out["replay_realtime_factor_serial"] = rs.realtime_factor  # one process: the reference path
+    out["replay_speedup_vs_serial"] = r.realtime_factor / rs.realtime_factor
+    if r.extra.get("replay_path") == "process":
+        i = next(j for j, x in enumerate(runs["ours"]) if x is r)
+        out["replay_worker_cpu_ms_per_session_s"] = r.extra["worker_cpu_s"] / r.session_s * 1e3
+        out["replay_parent_cpu_ms_per_session_s"] = (cpu["ours"][i] - r.extra["worker_cpu_s"]) / r.session_s * 1e3
+        # what two free cores give: the busier of the two processes sets the pace
+        out["replay_two_core_ceiling_realtime_factor"] = 1e3 / max(out["replay_worker_cpu_ms_per_session_s"],
+                                                                   out["replay_parent_cpu_ms_per_session_s"])
+    # session seconds per second of CPU time (all threads and processes): what one free core would
+    # give; on a shared, overloaded machine the wall-clock factor measures the neighbours
+    out["replay_cpu_realtime_factor"] = rs.session_s / min(cpu["serial"])
+    out["replay_cpu_realtime_factor_split"] = r.session_s / min(cpu["ours"])  # both processes' CPU
     out["live_session_realtime_factor"] = r.session_s / live  # the same session rendered + perceived live
     out["replay_speedup_vs_live"] = r.realtime_factor * live / r.session_s
     out["replay_ms_per_frame"] = r.wall_s / max(r.n_frames, 1) * 1e3
-    out["replay_identical"] = all(x.identical for x in runs["ours"] + runs["zarr"])
+    out["replay_identical"] = all(x.identical for x in runs["ours"] + runs["serial"] + runs["zarr"])
     out["replay_realtime_factor_observations"] = ro.realtime_factor  # recorded clouds -> estimator only
     out["replay_realtime_factor_zarr_reader"] = ref.realtime_factor
     out["replay_speedup_vs_zarr_reader"] = r.realtime_factor / ref.realtime_factor

@@ -209,7 +209,6 @@ def replay_episode(
     whenever this process may use two CPUs. Both give the same report; ``extra["replay_path"]``
     says which ran ("process" or "serial"; serial too where frames must be read through zarr).
     """
-    from ropotter_core.perception import Perception, PerceptionConfig
     from ropotter_core.session import MeshTracker
     from ropotter_core.types import FingerGeometry
 
@@ -252,25 +251,8 @@ def replay_episode(
     if mode == "frames":
         from ropotter_core.data import split_worker
 
-        perc = Perception(PerceptionConfig(finger=finger))
-        job = _frame_job(store, k)
-        w = None
-        if (split_worker.usable() if overlap is None else overlap) and job.readers is not None:
-            w = split_worker.worker()
-        path = "serial" if w is None else "process"
-        last_tick = None
-        for _, tick, item, pose in (_job_frames(job, store, k) if w is None else _split_stream(job, w, perc.config)):
-            if last_tick is not None and tick != last_tick:
-                angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
-            last_tick = tick
-            res = perc.process(item, pose) if w is None else perc.process_split(item, pose)
-            n_frames += 1
-            if bar is not None:
-                bar.update(1)
-            if res.observation is not None:
-                on_obs(res.observation, tick)
-        if last_tick is not None:
-            angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
+        with split_worker.freed_memory_kept():
+            path, n_frames, angle_diff, worker_cpu = _replay_frames(store, k, ticks, finger, overlap, on_obs, bar)
     else:
         for i in range(n_rec):
             m = rec["mesh_mask"][i]
@@ -306,12 +288,42 @@ def replay_episode(
     session_s = float(t[-1] - t[0]) if len(t) > 1 else 0.0
     extra: dict[str, Any] = {"replay_path": path} if path else {}
     if path == "process":
-        extra["worker_cpu_s"] = w.last_cpu_s
+        extra["worker_cpu_s"] = worker_cpu
     if act_err:
         extra["policy_first_action_vs_recorded_mm_mean"] = float(np.mean(act_err) * 1e3)
     return ReplayReport(ep.index, mode, n_frames, n_rec, len(replayed), diffs, session_s, wall,
                         len(pol_ms), float(np.mean(pol_ms)) if pol_ms else None, extra,
                         tolerance=0.0 if mode == "frames" else 1e-6)
+
+
+def _replay_frames(store: EpisodeStore, k: int, ticks: dict, finger: Any, overlap: bool | None, on_obs,
+                   bar) -> tuple[str, int, float, float]:
+    """The frames-mode loop of ``replay_episode``: (path taken, frames, largest wheel-angle
+    difference, the worker process's CPU seconds or NaN)."""
+    from ropotter_core.data import split_worker
+    from ropotter_core.perception import Perception, PerceptionConfig
+
+    angle_diff, n_frames = 0.0, 0
+    perc = Perception(PerceptionConfig(finger=finger))
+    job = _frame_job(store, k)
+    w = None
+    if (split_worker.usable() if overlap is None else overlap) and job.readers is not None:
+        w = split_worker.worker()
+    path = "serial" if w is None else "process"
+    last_tick = None
+    for _, tick, item, pose in (_job_frames(job, store, k) if w is None else _split_stream(job, w, perc.config)):
+        if last_tick is not None and tick != last_tick:
+            angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
+        last_tick = tick
+        res = perc.process(item, pose) if w is None else perc.process_split(item, pose)
+        n_frames += 1
+        if bar is not None:
+            bar.update(1)
+        if res.observation is not None:
+            on_obs(res.observation, tick)
+    if last_tick is not None:
+        angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
+    return path, n_frames, angle_diff, float("nan") if w is None else w.last_cpu_s
 
 
 def _angle_diff(angle: float | None, ticks: dict[str, np.ndarray], tick: int) -> float:

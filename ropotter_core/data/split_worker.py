@@ -19,12 +19,52 @@ produced them (``Perception.process_split``), so the replay is the same bit for 
 from __future__ import annotations
 
 import atexit
+import contextlib
+import ctypes
+import ctypes.util
 import multiprocessing as mp
 import os
 import pickle
 import threading
 import time
 from typing import Any
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters
+_GLIBC_DEFAULT = 128 * 1024  # both thresholds' initial values
+
+
+def _libc():
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else None
+    except OSError:  # pragma: no cover - not glibc
+        return None
+
+
+def _keep_freed_memory(libc) -> bool:
+    # 32 MB: glibc's largest mmap threshold on 64-bit; the trim threshold keeps up to 256 MB freed
+    return bool(libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, 256 << 20))
+
+
+@contextlib.contextmanager
+def freed_memory_kept():
+    """While replaying, glibc keeps freed memory for reuse instead of returning it to the system.
+
+    Why: a replay allocates and frees ~14 MB a second in arrays of 0.1-1 MB (a revolution's merge
+    alone ~4 MB); by default glibc hands such blocks back at once, so each new array costs a page
+    fault per 4 kB page: ~30k faults in an 8 s session, and half of the merge's time. Afterwards the
+    default thresholds are set again and the kept memory is released (``malloc_trim``). Elsewhere
+    than glibc this does nothing."""
+    libc = _libc()
+    ok = libc is not None and _keep_freed_memory(libc)
+    try:
+        yield
+    finally:
+        if ok:
+            libc.mallopt(_M_TRIM_THRESHOLD, _GLIBC_DEFAULT)
+            libc.mallopt(_M_MMAP_THRESHOLD, _GLIBC_DEFAULT)
+            libc.malloc_trim(0)
+
 
 _DONE = b"done:"  # + the job's CPU seconds in the worker (all its threads)
 
@@ -41,6 +81,9 @@ def _serve(ctl, out, *parent_ends) -> None:
     from ropotter_core.perception import Perception
 
     numcodecs.blosc.use_threads = False  # blosc's global thread pool belongs to the parent
+    libc = _libc()
+    if libc is not None:  # this process only replays: keep freed memory (see freed_memory_kept)
+        _keep_freed_memory(libc)
     q: queue.SimpleQueue = queue.SimpleQueue()
 
     def send() -> None:
