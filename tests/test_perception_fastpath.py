@@ -167,8 +167,8 @@ def test_replayed_stream_matches_the_previous_dense_pipeline(recorded_frames):
 
 
 def test_split_then_process_split_is_process_bit_for_bit():
-    """What replay's worker process does (``split``, pickled across, then ``process_split``) gives
-    exactly ``process``: every frame of the CI session plus bad ones (a repeat, one out of order, a
+    """What replay's two processes do (``split`` and ``track`` in one, pickled across, ``merge`` in
+    the other) gives exactly ``process``: every frame of the CI session plus bad ones (a repeat, one out of order, a
     NaN calibration, an empty depth image) and the merged observations."""
     import pickle
     from dataclasses import replace as dc_replace
@@ -182,11 +182,14 @@ def test_split_then_process_split_is_process_bit_for_bit():
     stream = frames[:10] + [frames[9], frames[3]] + frames[10:20]
     stream += [(dc_replace(frames[20][0], T_W_C=bad_T), frames[20][1]),
                (dc_replace(frames[21][0], depth=np.zeros_like(frames[21][0].depth)), frames[21][1])] + frames[22:]
-    a, b = Perception(), Perception()
+    a, b, worker = Perception(), Perception(), Perception()
     n_obs = 0
     for fr, pose in stream:
         ra = a.process(fr, pose)
-        rb = b.process_split(pickle.loads(pickle.dumps(b.split(fr, pose))), pose)
+        sp = worker.split(fr, pose)  # what replay's worker process does, then pickles
+        sp, tr = pickle.loads(pickle.dumps((sp, worker.track(sp, pose))))
+        rb = b.merge(sp, tr, pose)  # and what the replaying process does with it
+        assert tr.wheel_angle == a.wheel_angle
         assert (ra.angle, ra.markers, ra.accepted, ra.flags, ra.n_points) == (rb.angle, rb.markers, rb.accepted, rb.flags, rb.n_points)
         assert ra.clay_points.tobytes() == rb.clay_points.tobytes()
         assert {k: d.xy.tobytes() for k, d in ra.detections.items()} == {k: d.xy.tobytes() for k, d in rb.detections.items()}
@@ -196,7 +199,7 @@ def test_split_then_process_split_is_process_bit_for_bit():
             oa, ob = ra.observation, rb.observation
             assert oa.points.tobytes() == ob.points.tobytes() and oa.flags == ob.flags
             assert oa.cross_section.tobytes() == ob.cross_section.tobytes() and oa.coverage == ob.coverage
-    assert n_obs >= 2 and a.n_rejected == b.n_rejected >= 4
+    assert n_obs >= 2 and a.n_rejected == b.n_rejected >= 4 and a.n_frames == b.n_frames
     with pytest.raises(ValueError, match="finger_pose"):
         b.split(frames[0][0], "not a pose")
 

@@ -153,7 +153,8 @@ def _job_frames(job: FrameJob, store: EpisodeStore | None = None, k: int = 0):
 
 
 def _split_stream(job: FrameJob, w: Any, config: Any):
-    """Yield (seq, tick, FrameSplit, finger Pose | None) in recorded order, split by worker ``w``."""
+    """Yield (seq, tick, (FrameSplit, FrameTrack), finger Pose | None) in recorded order, split and
+    tracked by worker ``w``."""
     splits = w.splits(job, config)
     pose = _poses()
     for seq, ci, j in job.order.tolist():
@@ -310,19 +311,24 @@ def _replay_frames(store: EpisodeStore, k: int, ticks: dict, finger: Any, overla
     if (split_worker.usable() if overlap is None else overlap) and job.readers is not None:
         w = split_worker.worker()
     path = "serial" if w is None else "process"
-    last_tick = None
+    last_tick, wheel_angle = None, None
     for _, tick, item, pose in (_job_frames(job, store, k) if w is None else _split_stream(job, w, perc.config)):
         if last_tick is not None and tick != last_tick:
-            angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
+            angle_diff = max(angle_diff, _angle_diff(wheel_angle, ticks, last_tick))
         last_tick = tick
-        res = perc.process(item, pose) if w is None else perc.process_split(item, pose)
+        if w is None:
+            res = perc.process(item, pose)
+            wheel_angle = perc.wheel_angle
+        else:  # split and tracked by the worker: the merge here
+            res = perc.merge(item[0], item[1], pose)
+            wheel_angle = item[1].wheel_angle
         n_frames += 1
         if bar is not None:
             bar.update(1)
         if res.observation is not None:
             on_obs(res.observation, tick)
     if last_tick is not None:
-        angle_diff = max(angle_diff, _angle_diff(perc.wheel_angle, ticks, last_tick))
+        angle_diff = max(angle_diff, _angle_diff(wheel_angle, ticks, last_tick))
     return path, n_frames, angle_diff, float("nan") if w is None else w.last_cpu_s
 
 

@@ -1,19 +1,21 @@
-"""A second process for replay: it reads and decodes an episode's frames and runs the stateless half
-of perception on them (``Perception.split``: crop, clay points, marker centroids), while the replaying
-process tracks the angle, merges revolutions and runs the estimator on what it sends back.
+"""A second process for replay: it reads and decodes an episode's frames and runs the first part of
+perception on them (``Perception.split``: crop, clay points, marker centroids; then
+``Perception.track``: time checks and the angle tracker), while the replaying process merges the
+revolutions (``Perception.merge``) and runs the estimator on what it sends back.
 
 Why a process and not a thread: the per-frame work is ~0.5 ms of many short NumPy calls, which hold
-the GIL most of the time; a thread next to the estimator gained nothing measurable. The split is
-where the work divides about evenly (decode + split ~45 %, tracking + merge + estimator ~55 % of a
-serial replay) and where the data crossing is small (a frame's ~2k clay points and two centroids,
-~50 kB, instead of its 380 kB of images).
+the GIL most of the time; a thread next to the estimator gained nothing measurable. Why this split:
+it is where the work divides about evenly (measured in CPU time per session second: worker ~40 ms,
+replaying process ~40 ms, against ~70 ms serial; with the tracker on the replaying side it had 20 %
+more to do than the worker) and where the data crossing is small (a frame's ~2k clay points, two
+centroids and an angle estimate, ~60 kB, instead of its 380 kB of images).
 
 The worker is forked once and reused by later replays of the same process (a fork costs ~15 ms, a
 spawned interpreter ~0.5 s of imports); it never touches zarr (chunk files are read by
-``store.ChunkReader``), and it dies with its parent (daemon). Results travel in recorded order
-through a pipe; a sender thread in the worker keeps it running ahead while the parent is busy with
-a merge or an estimator step. The parent consumes them exactly as ``Perception.process`` would have
-produced them (``Perception.process_split``), so the replay is the same bit for bit.
+``store.ChunkReader``) and dies with its parent (daemon). Results travel in recorded order through a
+pipe; a sender thread in the worker keeps it running ahead while the parent is busy with a merge or
+an estimator step. ``merge(split, track)`` gives exactly what ``Perception.process`` gives, so the
+replay is the same bit for bit.
 """
 
 from __future__ import annotations
@@ -109,16 +111,18 @@ def _serve(ctl, out, *parent_ends) -> None:
         try:
             perc = Perception(config)
             for _, _, fr, pose in _job_frames(job):
-                q.put(pickle.dumps(perc.split(fr, pose), protocol=pickle.HIGHEST_PROTOCOL))
+                sp = perc.split(fr, pose)
+                q.put(pickle.dumps((sp, perc.track(sp, pose)), protocol=pickle.HIGHEST_PROTOCOL))
             q.put(_DONE + repr(time.process_time() - c0).encode())
         except BaseException as e:  # the parent re-raises it
-            q.put(pickle.dumps(("error", e), protocol=pickle.HIGHEST_PROTOCOL))
+            q.put(pickle.dumps(e, protocol=pickle.HIGHEST_PROTOCOL))
     q.put(None)
     sender.join()
 
 
 class SplitWorker:
-    """The replay worker process: ``splits(job, config)`` yields each frame's ``FrameSplit`` in order."""
+    """The replay worker process: ``splits(job, config)`` yields each frame's ``(FrameSplit,
+    FrameTrack)`` in order."""
 
     def __init__(self) -> None:
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
@@ -151,8 +155,8 @@ class SplitWorker:
                     finished = True
                     return
                 x = pickle.loads(b)
-                if isinstance(x, tuple):
-                    raise x[1]
+                if isinstance(x, BaseException):
+                    raise x
                 yield x
         finally:
             self.busy = False

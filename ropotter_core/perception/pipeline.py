@@ -73,6 +73,18 @@ _EMPTY = np.empty((0, 3))
 
 
 @dataclass(frozen=True)
+class FrameTrack:
+    """What ``Perception.track`` made of a split frame: ``flag`` when the frame was refused before
+    tracking (non_finite, out_of_order, duplicate, empty), else the angle ``estimate``; and the
+    tracker's angle after the frame (``Perception.wheel_angle``)."""
+
+    flag: str | None
+    n_returns: int
+    estimate: AngleEstimate | None
+    wheel_angle: float | None
+
+
+@dataclass(frozen=True)
 class FrameSplit:
     """What ``Perception.split`` made of one frame: cropped clay (N, 3) in W at the frame's time and
     the marker detections, or ``reject`` ("non_finite", "empty") for a frame that cannot be used."""
@@ -274,13 +286,52 @@ class Perception:
 
     def process_split(self, split: FrameSplit, finger_pose: Pose | None) -> FrameResult:
         """The stateful half of ``process`` (time checks, angle tracking, revolution merge), in time order."""
+        return self.merge(split, self.track(split, finger_pose), finger_pose)
+
+    def track(self, split: FrameSplit, finger_pose: Pose | None) -> FrameTrack:
+        """The time checks and the angle tracker on a split frame (all the state but the merge's).
+
+        Replay runs this in its worker process, after ``split``, and ``merge`` in the replaying one."""
         s = split
-        pre = self._precheck(s.t, finger_pose, s.camera_id, s.index)
-        if pre is not None:
-            return pre
+        flag = self._precheck_flag(s.t, finger_pose, s.camera_id)
+        if flag is not None:
+            return FrameTrack(flag, 0, None, self.tracker.angle)
         if s.reject is not None:
-            return self._rejected(s.reject, s.t, s.camera_id, s.index, s.n_returns)
-        return self._track(s.clay, s.detections, s.t, finger_pose, s.camera_id, s.index, s.n_returns)
+            return FrameTrack(s.reject, s.n_returns, None, self.tracker.angle)
+        est: AngleEstimate = self.tracker.update(s.detections, float(s.t))
+        self.last_t = float(s.t)
+        if s.camera_id:
+            self._camera_t[s.camera_id] = float(s.t)
+        return FrameTrack(None, s.n_returns, est, self.tracker.angle)
+
+    def merge(self, split: FrameSplit, track: FrameTrack, finger_pose: Pose | None) -> FrameResult:
+        """The revolution merge of a tracked frame: its FrameResult, with the Observation when it
+        closed a revolution."""
+        s, tr = split, track
+        self.n_frames += 1
+        if tr.flag is not None:
+            self.n_rejected += 1
+            self.merger.note_dropped()
+            return FrameResult(float(s.t), s.camera_id, s.index, None, (), {}, tr.n_returns, _EMPTY, False,
+                               (tr.flag,))
+        est = tr.estimate
+        if est.angle is None:
+            self.n_rejected += 1
+            self.merger.note_dropped()
+            return FrameResult(
+                float(s.t), s.camera_id, s.index, None, (), s.detections, s.n_returns, s.clay, False, est.flags
+            )
+        discarded = self.merger.n_discarded
+        rev = self.merger.add(rotate_z(s.clay, -est.angle), est.angle, float(s.t), s.camera_id, finger_pose)
+        flags = est.flags
+        if self.merger.n_discarded > discarded:
+            flags = (*flags, "revolution_too_few_points")
+        if rev is not None:
+            self.last_observation = rev.observation
+        return FrameResult(
+            float(s.t), s.camera_id, s.index, est.angle, est.markers, s.detections, s.n_returns, s.clay, True,
+            flags, rev,
+        )
 
     def process_points(
         self,
@@ -314,16 +365,20 @@ class Perception:
         self.merger.note_dropped()
         return FrameResult(float(t), camera_id, index, None, (), {}, n, _EMPTY, False, (flag,))
 
-    def _precheck(self, t: float, finger_pose: Pose | None, camera_id: str, index: int) -> FrameResult | None:
+    def _precheck_flag(self, t: float, finger_pose: Pose | None, camera_id: str) -> str | None:
         if finger_pose is not None and not isinstance(finger_pose, Pose):
             raise ValueError(f"finger_pose must be a Pose or None, got {type(finger_pose).__name__}")
         if not np.isfinite(t):
-            return self._rejected("non_finite", t, camera_id, index, 0)
+            return "non_finite"
         if self.last_t is not None and t < self.last_t:
-            return self._rejected("out_of_order", t, camera_id, index, 0)
+            return "out_of_order"
         if camera_id and t <= self._camera_t.get(camera_id, -np.inf):  # the same camera twice at one time
-            return self._rejected("duplicate", t, camera_id, index, 0)
+            return "duplicate"
         return None
+
+    def _precheck(self, t: float, finger_pose: Pose | None, camera_id: str, index: int) -> FrameResult | None:
+        flag = self._precheck_flag(t, finger_pose, camera_id)
+        return None if flag is None else self._rejected(flag, t, camera_id, index, 0)
 
     def _process(
         self,
@@ -335,47 +390,5 @@ class Perception:
         index: int,
         n_returns: int,
     ) -> FrameResult:
-        return self._track(clay, centroids(markers, self.config.markers), t, finger_pose, camera_id, index,
-                           n_returns)
-
-    def _track(
-        self,
-        clay: np.ndarray,
-        detections: dict[str, MarkerDetection],
-        t: float,
-        finger_pose: Pose | None,
-        camera_id: str,
-        index: int,
-        n_returns: int,
-    ) -> FrameResult:
-        self.n_frames += 1
-        est: AngleEstimate = self.tracker.update(detections, float(t))
-        self.last_t = float(t)
-        if camera_id:
-            self._camera_t[camera_id] = float(t)
-        if est.angle is None:
-            self.n_rejected += 1
-            self.merger.note_dropped()
-            return FrameResult(
-                float(t), camera_id, index, None, (), detections, n_returns, clay, False, est.flags
-            )
-        discarded = self.merger.n_discarded
-        rev = self.merger.add(rotate_z(clay, -est.angle), est.angle, float(t), camera_id, finger_pose)
-        flags = est.flags
-        if self.merger.n_discarded > discarded:
-            flags = (*flags, "revolution_too_few_points")
-        if rev is not None:
-            self.last_observation = rev.observation
-        return FrameResult(
-            float(t),
-            camera_id,
-            index,
-            est.angle,
-            est.markers,
-            detections,
-            n_returns,
-            clay,
-            True,
-            flags,
-            rev,
-        )
+        split = FrameSplit(t, camera_id, index, n_returns, clay, centroids(markers, self.config.markers))
+        return self.process_split(split, finger_pose)
