@@ -128,6 +128,12 @@ class SplitWorker:
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         ctl_r, self._ctl = ctx.Pipe(duplex=False)
         self._out, out_w = ctx.Pipe(duplex=False)
+        try:  # a 1 MB pipe (Linux; 64 kB by default): fewer wake-ups, ~17 frames in flight
+            import fcntl
+
+            fcntl.fcntl(self._out.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
+        except (ImportError, OSError):
+            pass
         ends = (self._ctl, self._out) if ctx.get_start_method() == "fork" else ()
         self.proc = ctx.Process(target=_serve, args=(ctl_r, out_w, *ends), name="ropotter-replay-split",
                                 daemon=True)
