@@ -150,13 +150,9 @@ def _replay_factor(tmp: Path, seconds: float) -> dict:
     # path (overlap=False: one process, as on one core) and the session-1 zarr reader, interleaved,
     # best of three each (the machine is shared)
     runs: dict[str, list] = {"ours": [], "serial": [], "zarr": [], "obs": []}
-    cpu: dict[str, list[float]] = {"ours": [], "serial": []}
     for _ in range(3):
         for name, overlap in (("ours", None), ("serial", False)):
-            c0 = time.process_time()
             runs[name].append(rp.replay_episode(EpisodeStore.open(p), 0, overlap=overlap))
-            # this process's CPU time (all its threads), plus the worker process's for the split path
-            cpu[name].append(time.process_time() - c0 + runs[name][-1].extra.get("worker_cpu_s", 0.0))
         ref_store = EpisodeStore.open(p)
         ref_store.direct_reads = False  # every frame read through zarr, as the session-1 reader did
         runs["zarr"].append(rp.replay_episode(ref_store, 0))
@@ -166,17 +162,18 @@ def _replay_factor(tmp: Path, seconds: float) -> dict:
     out["replay_path"] = r.extra.get("replay_path")
     out["replay_realtime_factor_serial"] = rs.realtime_factor  # one process: the reference path
     out["replay_speedup_vs_serial"] = r.realtime_factor / rs.realtime_factor
+    # CPU time over the timed replay (all threads), per session second: on a shared, overloaded
+    # machine the wall clock measures the neighbours, CPU time what a free core would give
+    cpu_serial = min(x.extra["cpu_s"] for x in runs["serial"])
+    out["replay_cpu_realtime_factor"] = rs.session_s / cpu_serial  # serial: what one free core gives
     if r.extra.get("replay_path") == "process":
-        i = next(j for j, x in enumerate(runs["ours"]) if x is r)
-        out["replay_worker_cpu_ms_per_session_s"] = r.extra["worker_cpu_s"] / r.session_s * 1e3
-        out["replay_parent_cpu_ms_per_session_s"] = (cpu["ours"][i] - r.extra["worker_cpu_s"]) / r.session_s * 1e3
+        parent = min(x.extra["cpu_s"] for x in runs["ours"])
+        worker = min(x.extra["worker_cpu_s"] for x in runs["ours"])
+        out["replay_parent_cpu_ms_per_session_s"] = parent / r.session_s * 1e3
+        out["replay_worker_cpu_ms_per_session_s"] = worker / r.session_s * 1e3
+        out["replay_serial_cpu_ms_per_session_s"] = cpu_serial / r.session_s * 1e3
         # what two free cores give: the busier of the two processes sets the pace
-        out["replay_two_core_ceiling_realtime_factor"] = 1e3 / max(out["replay_worker_cpu_ms_per_session_s"],
-                                                                   out["replay_parent_cpu_ms_per_session_s"])
-    # session seconds per second of CPU time (all threads and processes): what one free core would
-    # give; on a shared, overloaded machine the wall-clock factor measures the neighbours
-    out["replay_cpu_realtime_factor"] = rs.session_s / min(cpu["serial"])
-    out["replay_cpu_realtime_factor_split"] = r.session_s / min(cpu["ours"])  # both processes' CPU
+        out["replay_two_core_ceiling_realtime_factor"] = r.session_s / max(parent, worker)
     out["live_session_realtime_factor"] = r.session_s / live  # the same session rendered + perceived live
     out["replay_speedup_vs_live"] = r.realtime_factor * live / r.session_s
     out["replay_ms_per_frame"] = r.wall_s / max(r.n_frames, 1) * 1e3

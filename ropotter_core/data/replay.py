@@ -208,7 +208,8 @@ def replay_episode(
     the frames (``split_worker``) while this one tracks, merges and runs the estimator and the
     policy; False: all of it here, in turn (the reference path); None (default): the second process
     whenever this process may use two CPUs. Both give the same report; ``extra["replay_path"]``
-    says which ran ("process" or "serial"; serial too where frames must be read through zarr).
+    says which ran ("process" or "serial"; serial too where frames must be read through zarr),
+    ``extra["cpu_s"]`` this process's CPU time over ``wall_s`` and ``extra["worker_cpu_s"]`` the worker's.
     """
     from ropotter_core.session import MeshTracker
     from ropotter_core.types import FingerGeometry
@@ -247,7 +248,7 @@ def replay_episode(
         from tqdm import tqdm
 
         bar = tqdm(total=None, desc=f"replay episode {ep.index}", unit="frame")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     path = ""
     if mode == "frames":
         from ropotter_core.data import split_worker
@@ -266,7 +267,7 @@ def replay_episode(
             if bar is not None:
                 bar.update(1)
             del m
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     if bar is not None:
         bar.close()
     n = min(n_rec, len(replayed))
@@ -287,7 +288,8 @@ def replay_episode(
         diffs["wheel_angle"] = float(angle_diff)
     t = ticks["t"]
     session_s = float(t[-1] - t[0]) if len(t) > 1 else 0.0
-    extra: dict[str, Any] = {"replay_path": path} if path else {}
+    # CPU seconds over ``wall_s``: this process's (all its threads) and, on the process path, the worker's
+    extra: dict[str, Any] = {"replay_path": path, "cpu_s": cpu} if path else {"cpu_s": cpu}
     if path == "process":
         extra["worker_cpu_s"] = worker_cpu
     if act_err:
