@@ -224,3 +224,25 @@ def test_a_missing_frame_chunk_names_the_file_and_key(recorded, tmp_path):
     chunk.write_bytes(b"not a blosc chunk")
     with pytest.raises(ValueError, match=r"frames/episode_0/top/depth.*1\.0\.0"):
         EpisodeStore.open(p).read_frame_images(0, "top", 0, 16)
+
+
+def test_direct_reads_equal_zarr_reads_fill_values_included(recorded, tmp_path):
+    """Every array replay reads without zarr (ticks, observations, frame streams) equals zarr's read,
+    dtype and bits, also where a chunk file is missing (zarr's fill value: NaN, 0, False)."""
+    import shutil
+
+    p = tmp_path / "holes.zarr"
+    shutil.copytree(recorded, p)
+    for chunk in ("data/t/0", "data/wheel_angle_valid/0", "obs/tick/0", "frames/episode_0/side/T_W_C/0.0.0"):
+        (p / chunk).unlink()
+    a, b = EpisodeStore.open(p), EpisodeStore.open(p)
+    b.direct_reads = False
+    got = [a.read_ticks(0), a.read_obs(0), a.read_frames(0, "side"), a.read_frames(0, "top")]
+    ref = [b.read_ticks(0), b.read_obs(0), b.read_frames(0, "side"), b.read_frames(0, "top")]
+    for x, y in zip(got, ref, strict=True):
+        assert x.keys() == y.keys()
+        for key in x:
+            assert x[key].dtype == y[key].dtype and x[key].shape == y[key].shape, key
+            assert x[key].tobytes() == y[key].tobytes(), key
+    assert np.isnan(got[0]["t"]).all() and not got[0]["wheel_angle_valid"].any() and (got[1]["tick"] == 0).all()
+    assert a.frame_attrs(0, "top") == dict(b.frames_group(0, "top").attrs)
