@@ -277,6 +277,8 @@ class EpisodeStore:
     def frame_cameras(self, k: int) -> list[str]:
         """Cameras with raw frames in episode k (empty when recorded with frames off)."""
         g = f"frames/episode_{self.episode(k).index}"
+        if self.direct_reads and (self.path / g / ".zgroup").is_file():  # format 2 on disk: no zarr call
+            return sorted(d.name for d in (self.path / g).iterdir() if (d / ".zgroup").is_file())
         if g not in self.root:
             return []
         return sorted(name for name, _ in self.root[g].groups())
@@ -301,8 +303,9 @@ class EpisodeStore:
         return self.root[key]
 
     def read_frames(self, k: int, camera: str, keys=None, sl: slice | None = None) -> dict[str, np.ndarray]:
-        self.frames_group(k, camera)  # a clear error when the camera has no frames
         prefix = f"frames/episode_{self.episode(k).index}/{camera}"
+        if not (self.direct_reads and (self.path / prefix / ".zgroup").is_file()):
+            self.frames_group(k, camera)  # a clear error when the camera has no frames
         keys = keys or list(schema.FRAME_KEYS)
         if sl is None:
             return {key: self._read_rows(f"{prefix}/{key}", 0, None) for key in keys}
