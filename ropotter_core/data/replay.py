@@ -220,6 +220,12 @@ def replay_episode(
     ticks = store.read_ticks(k, ["t", "wheel_angle", "wheel_angle_valid", "ee_pose", "action", "obs_row"])
     n_rec = len(rec["t"])
     mesh = MeshTracker(finger) if estimator else None
+    # imported here, not on first use inside the timed loop: process setup, not replay work
+    import ropotter_core.perception  # noqa: F401
+    from ropotter_core.data import split_worker  # noqa: F401
+
+    if estimator:
+        import ropotter_core.estimator.estimator  # noqa: F401
     if hasattr(policy, "reset"):
         policy.reset()
     cams = store.frame_cameras(k)
