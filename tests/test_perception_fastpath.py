@@ -183,12 +183,13 @@ def test_split_then_process_split_is_process_bit_for_bit():
     stream += [(dc_replace(frames[20][0], T_W_C=bad_T), frames[20][1]),
                (dc_replace(frames[21][0], depth=np.zeros_like(frames[21][0].depth)), frames[21][1])] + frames[22:]
     a, b, worker = Perception(), Perception(), Perception()
-    n_obs = 0
+    n_obs = n_finger = 0
     for fr, pose in stream:
         ra = a.process(fr, pose)
-        sp = worker.split(fr, pose)  # what replay's worker process does, then pickles
+        sp = worker.split(fr, pose, defer_finger=True)  # what replay's worker process does, then pickles
         sp, tr = pickle.loads(pickle.dumps((sp, worker.track(sp, pose))))
         rb = b.merge(sp, tr, pose)  # and what the replaying process does with it
+        n_finger += sp.finger_pending and len(rb.clay_points) < len(sp.clay)
         assert tr.wheel_angle == a.wheel_angle
         assert (ra.angle, ra.markers, ra.accepted, ra.flags, ra.n_points) == (rb.angle, rb.markers, rb.accepted, rb.flags, rb.n_points)
         assert ra.clay_points.tobytes() == rb.clay_points.tobytes()
@@ -200,6 +201,7 @@ def test_split_then_process_split_is_process_bit_for_bit():
             assert oa.points.tobytes() == ob.points.tobytes() and oa.flags == ob.flags
             assert oa.cross_section.tobytes() == ob.cross_section.tobytes() and oa.coverage == ob.coverage
     assert n_obs >= 2 and a.n_rejected == b.n_rejected >= 4 and a.n_frames == b.n_frames
+    assert n_finger >= 10  # frames where the finger test was left to merge and cut points there
     with pytest.raises(ValueError, match="finger_pose"):
         b.split(frames[0][0], "not a pose")
 

@@ -5,10 +5,12 @@ revolutions (``Perception.merge``) and runs the estimator on what it sends back.
 
 Why a process and not a thread: the per-frame work is ~0.5 ms of many short NumPy calls, which hold
 the GIL most of the time; a thread next to the estimator gained nothing measurable. Why this split:
-it is where the work divides about evenly (measured in CPU time per session second: worker ~40 ms,
-replaying process ~40 ms, against ~70 ms serial; with the tracker on the replaying side it had 20 %
-more to do than the worker) and where the data crossing is small (a frame's ~2k clay points, two
-centroids and an angle estimate, ~60 kB, instead of its 380 kB of images).
+it is where the work divides about evenly and the data crossing is small (a frame's ~2k clay
+points, two centroids and an angle estimate, ~60 kB, instead of its 380 kB of images). Measured in
+CPU time per session second (shared machine): serial ~70-80 ms; tracker and finger test in the
+replaying process 45 / worker 36; both in the worker 35 / 40; the finger test of every other frame
+left to the replaying process (``split(defer_finger=True)``, which ``merge`` finishes exactly as
+``split`` would have) evens them out.
 
 The worker is forked once and reused by later replays of the same process (a fork costs ~15 ms, a
 spawned interpreter ~0.5 s of imports); it never touches zarr (chunk files are read by
@@ -110,8 +112,10 @@ def _serve(ctl, out, *parent_ends) -> None:
         c0 = time.process_time()
         try:
             perc = Perception(config)
-            for _, _, fr, pose in _job_frames(job):
-                sp = perc.split(fr, pose)
+            for i, (_, _, fr, pose) in enumerate(_job_frames(job)):
+                # every other frame's finger test is left to the replaying process's merge: it
+                # balances the two (all of it there, ~6 ms a session second, would tip it over)
+                sp = perc.split(fr, pose, defer_finger=i % 2 == 1)
                 q.put(pickle.dumps((sp, perc.track(sp, pose)), protocol=pickle.HIGHEST_PROTOCOL))
             q.put(_DONE + repr(time.process_time() - c0).encode())
         except BaseException as e:  # the parent re-raises it

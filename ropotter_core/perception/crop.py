@@ -79,25 +79,35 @@ def clay_mask_xyz(
     if exclude is not None:
         keep &= ~exclude
     if finger is not None and finger_pose is not None and keep.any():
-        # exact capsule test only for the points inside the capsule's bounding box
-        a, b = _finger_segment(finger, finger_pose)
-        grow = finger.radius + cfg.finger_margin
-        lo, hi = np.minimum(a, b) - grow, np.maximum(a, b) + grow
-        box = keep & (x >= lo[0]) & (x <= hi[0])
-        box &= (y >= lo[1]) & (y <= hi[1])
-        box &= (z >= lo[2]) & (z <= hi[2])
-        idx = np.flatnonzero(box)
-        if len(idx):  # FingerGeometry.contains, reusing the segment computed above
-            px, py, pz = x[idx], y[idx], z[idx]
-            p = np.empty((len(idx), 3))
-            p[:, 0], p[:, 1], p[:, 2] = px, py, pz
-            ab = b - a
-            s = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
-            # |p - (a + s ab)| per coordinate: the same sums in the same order as np.linalg.norm
-            dx, dy, dz = px - (a[0] + s * ab[0]), py - (a[1] + s * ab[1]), pz - (a[2] + s * ab[2])
-            inside = np.sqrt((dx**2 + dy**2) + dz**2) < grow
-            keep[idx[inside]] = False
+        drop_finger(keep, x, y, z, cfg, finger, finger_pose)
     return keep
+
+
+def drop_finger(
+    keep: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, cfg: CropConfig, finger: FingerGeometry,
+    finger_pose: Pose,
+) -> None:
+    """Clear ``keep`` (in place) where the kept points lie inside the finger grown by the margin: the
+    last test of ``clay_mask_xyz``, exposed so replay can run it in another process than the rest
+    (on the points that passed the others it decides each point exactly as there)."""
+    # exact capsule test only for the points inside the capsule's bounding box
+    a, b = _finger_segment(finger, finger_pose)
+    grow = finger.radius + cfg.finger_margin
+    lo, hi = np.minimum(a, b) - grow, np.maximum(a, b) + grow
+    box = keep & (x >= lo[0]) & (x <= hi[0])
+    box &= (y >= lo[1]) & (y <= hi[1])
+    box &= (z >= lo[2]) & (z <= hi[2])
+    idx = np.flatnonzero(box)
+    if len(idx):  # FingerGeometry.contains, reusing the segment computed above
+        px, py, pz = x[idx], y[idx], z[idx]
+        p = np.empty((len(idx), 3))
+        p[:, 0], p[:, 1], p[:, 2] = px, py, pz
+        ab = b - a
+        s = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
+        # |p - (a + s ab)| per coordinate: the same sums in the same order as np.linalg.norm
+        dx, dy, dz = px - (a[0] + s * ab[0]), py - (a[1] + s * ab[1]), pz - (a[2] + s * ab[2])
+        inside = np.sqrt((dx**2 + dy**2) + dz**2) < grow
+        keep[idx[inside]] = False
 
 
 def inside_revolved_finger(

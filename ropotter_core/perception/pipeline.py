@@ -23,7 +23,7 @@ import numpy as np
 
 from ropotter_core.geometry.planar import rotate_z
 from ropotter_core.perception.backproject import RayCache
-from ropotter_core.perception.crop import CropConfig, clay_mask, clay_mask_xyz
+from ropotter_core.perception.crop import CropConfig, clay_mask, clay_mask_xyz, drop_finger
 from ropotter_core.perception.markers import (
     AngleEstimate,
     MarkerColorTable,
@@ -96,6 +96,7 @@ class FrameSplit:
     clay: np.ndarray
     detections: dict[str, MarkerDetection]
     reject: str | None = None
+    finger_pending: bool = False  # the finger test is left to ``merge`` (``split(defer_finger=True)``)
 
 
 def _xyz(rx: np.ndarray, ry: np.ndarray, o: np.ndarray, idx: np.ndarray, d: np.ndarray, zw: np.ndarray) -> np.ndarray:
@@ -258,12 +259,14 @@ class Perception:
         """One camera frame with the finger pose at the frame's time (None: no finger in view)."""
         return self.process_split(self.split(frame, finger_pose), finger_pose)
 
-    def split(self, frame: CameraFrame, finger_pose: Pose | None) -> FrameSplit:
+    def split(self, frame: CameraFrame, finger_pose: Pose | None, defer_finger: bool = False) -> FrameSplit:
         """The stateless half of ``process``: the frame's cropped clay and its marker detections.
 
         It reads no tracking state (only per-camera caches that depend on the calibration alone), so
         another process can run it ahead on later frames while this one tracks and merges
-        (``data.replay``); ``process_split`` then gives exactly what ``process`` would."""
+        (``data.replay``); ``process_split`` then gives exactly what ``process`` would.
+        ``defer_finger`` leaves the crop's finger test to ``merge`` (the tracker does not need the
+        clay, so replay balances its two processes with it; the test decides each point as here)."""
         if not isinstance(frame, CameraFrame):
             raise ValueError(f"frame must be a CameraFrame, got {type(frame).__name__}")
         depth, color = np.asarray(frame.depth), np.asarray(frame.color)
@@ -278,11 +281,12 @@ class Perception:
         if not (np.all(np.isfinite(frame.T_W_C)) and np.isfinite(frame.depth_scale)):
             return FrameSplit(frame.t, frame.camera_id, frame.index, int(np.count_nonzero(depth)),
                               _EMPTY, {}, "non_finite")
-        clay, markers, n_valid = self._split_frame(frame, finger_pose)
+        defer = defer_finger and finger_pose is not None
+        clay, markers, n_valid = self._split_frame(frame, None if defer else finger_pose)
         if n_valid == 0:
             return FrameSplit(frame.t, frame.camera_id, frame.index, 0, _EMPTY, {}, "empty")
         return FrameSplit(frame.t, frame.camera_id, frame.index, n_valid, clay,
-                          centroids(markers, self.config.markers))
+                          centroids(markers, self.config.markers), finger_pending=defer)
 
     def process_split(self, split: FrameSplit, finger_pose: Pose | None) -> FrameResult:
         """The stateful half of ``process`` (time checks, angle tracking, revolution merge), in time order."""
@@ -309,6 +313,11 @@ class Perception:
         closed a revolution."""
         s, tr = split, track
         self.n_frames += 1
+        if s.finger_pending and tr.flag is None and len(s.clay):
+            keep = np.ones(len(s.clay), dtype=bool)
+            drop_finger(keep, s.clay[:, 0], s.clay[:, 1], s.clay[:, 2], self.config.crop, self.config.finger,
+                        finger_pose)
+            s = replace(s, clay=s.clay[keep], finger_pending=False)
         if tr.flag is not None:
             self.n_rejected += 1
             self.merger.note_dropped()
