@@ -8,7 +8,7 @@ the GIL most of the time; a thread next to the estimator gained nothing measurab
 it is where the work divides about evenly and the data crossing is small (a frame's ~2k clay
 points, two centroids and an angle estimate, ~60 kB, instead of its 380 kB of images). Measured in
 CPU time per session second (shared machine): serial ~70-80 ms; tracker and finger test in the
-replaying process 45 / worker 36; both in the worker 35 / 40; the finger test of every other frame
+replaying process 45 / worker 36; both in the worker 35 / 40; the finger test of every other tick
 left to the replaying process (``split(defer_finger=True)``, which ``merge`` finishes exactly as
 ``split`` would have) evens them out.
 
@@ -112,10 +112,11 @@ def _serve(ctl, out, *parent_ends) -> None:
         c0 = time.process_time()
         try:
             perc = Perception(config)
-            for i, (_, _, fr, pose) in enumerate(_job_frames(job)):
-                # every other frame's finger test is left to the replaying process's merge: it
-                # balances the two (all of it there, ~6 ms a session second, would tip it over)
-                sp = perc.split(fr, pose, defer_finger=i % 2 == 1)
+            for _, tick, fr, pose in _job_frames(job):
+                # the finger test of every other tick's frames is left to the replaying process's
+                # merge: it balances the two (all of it there, ~6 ms a session second, would tip it
+                # over); by tick, so each finger pose is turned into a segment in one process only
+                sp = perc.split(fr, pose, defer_finger=tick % 2 == 1)
                 q.put(pickle.dumps((sp, perc.track(sp, pose)), protocol=pickle.HIGHEST_PROTOCOL))
             q.put(_DONE + repr(time.process_time() - c0).encode())
         except BaseException as e:  # the parent re-raises it

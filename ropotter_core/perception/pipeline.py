@@ -311,13 +311,12 @@ class Perception:
     def merge(self, split: FrameSplit, track: FrameTrack, finger_pose: Pose | None) -> FrameResult:
         """The revolution merge of a tracked frame: its FrameResult, with the Observation when it
         closed a revolution."""
-        s, tr = split, track
+        s, tr, clay = split, track, split.clay
         self.n_frames += 1
-        if s.finger_pending and tr.flag is None and len(s.clay):
-            keep = np.ones(len(s.clay), dtype=bool)
-            drop_finger(keep, s.clay[:, 0], s.clay[:, 1], s.clay[:, 2], self.config.crop, self.config.finger,
-                        finger_pose)
-            s = replace(s, clay=s.clay[keep], finger_pending=False)
+        if s.finger_pending and tr.flag is None and len(clay):
+            keep = np.ones(len(clay), dtype=bool)
+            drop_finger(keep, clay[:, 0], clay[:, 1], clay[:, 2], self.config.crop, self.config.finger, finger_pose)
+            clay = clay[keep]
         if tr.flag is not None:
             self.n_rejected += 1
             self.merger.note_dropped()
@@ -328,17 +327,17 @@ class Perception:
             self.n_rejected += 1
             self.merger.note_dropped()
             return FrameResult(
-                float(s.t), s.camera_id, s.index, None, (), s.detections, s.n_returns, s.clay, False, est.flags
+                float(s.t), s.camera_id, s.index, None, (), s.detections, s.n_returns, clay, False, est.flags
             )
         discarded = self.merger.n_discarded
-        rev = self.merger.add(rotate_z(s.clay, -est.angle), est.angle, float(s.t), s.camera_id, finger_pose)
+        rev = self.merger.add(rotate_z(clay, -est.angle), est.angle, float(s.t), s.camera_id, finger_pose)
         flags = est.flags
         if self.merger.n_discarded > discarded:
             flags = (*flags, "revolution_too_few_points")
         if rev is not None:
             self.last_observation = rev.observation
         return FrameResult(
-            float(s.t), s.camera_id, s.index, est.angle, est.markers, s.detections, s.n_returns, s.clay, True,
+            float(s.t), s.camera_id, s.index, est.angle, est.markers, s.detections, s.n_returns, clay, True,
             flags, rev,
         )
 
