@@ -58,7 +58,7 @@ def test_replay_fails_when_outputs_drift(recorded, tmp_path):
 
 
 def _same_report(a, b) -> None:
-    timing = {"wall_s", "realtime_factor", "replay_path", "worker_cpu_s", "cpu_s"}
+    timing = {"wall_s", "realtime_factor", "replay_path", "worker_cpu_s", "cpu_s", "finger_tests_here"}
     da, db = ({k: v for k, v in r.as_dict().items() if k not in timing} for r in (a, b))
     assert da == db
 

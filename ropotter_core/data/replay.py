@@ -209,7 +209,8 @@ def replay_episode(
     policy; False: all of it here, in turn (the reference path); None (default): the second process
     whenever this process may use two CPUs. Both give the same report; ``extra["replay_path"]``
     says which ran ("process" or "serial"; serial too where frames must be read through zarr),
-    ``extra["cpu_s"]`` this process's CPU time over ``wall_s`` and ``extra["worker_cpu_s"]`` the worker's.
+    ``extra["cpu_s"]`` this process's CPU time over ``wall_s``, ``extra["worker_cpu_s"]`` the worker's and
+    ``extra["finger_tests_here"]`` how many frames' finger tests the worker left to this process.
     """
     from ropotter_core.session import MeshTracker
     from ropotter_core.types import FingerGeometry
@@ -297,7 +298,7 @@ def replay_episode(
     # CPU seconds over ``wall_s``: this process's (all its threads) and, on the process path, the worker's
     extra: dict[str, Any] = {"replay_path": path, "cpu_s": cpu} if path else {"cpu_s": cpu}
     if path == "process":
-        extra["worker_cpu_s"] = worker_cpu
+        extra["worker_cpu_s"], extra["finger_tests_here"] = worker_cpu
     if act_err:
         extra["policy_first_action_vs_recorded_mm_mean"] = float(np.mean(act_err) * 1e3)
     return ReplayReport(ep.index, mode, n_frames, n_rec, len(replayed), diffs, session_s, wall,
@@ -306,9 +307,9 @@ def replay_episode(
 
 
 def _replay_frames(store: EpisodeStore, k: int, ticks: dict, finger: Any, overlap: bool | None, on_obs,
-                   bar) -> tuple[str, int, float, float]:
+                   bar) -> tuple[str, int, float, tuple[float, int]]:
     """The frames-mode loop of ``replay_episode``: (path taken, frames, largest wheel-angle
-    difference, the worker process's CPU seconds or NaN)."""
+    difference, (the worker process's CPU seconds or NaN, frames whose finger test it left here))."""
     from ropotter_core.data import split_worker
     from ropotter_core.perception import Perception, PerceptionConfig
 
@@ -337,7 +338,7 @@ def _replay_frames(store: EpisodeStore, k: int, ticks: dict, finger: Any, overla
             on_obs(res.observation, tick)
     if last_tick is not None:
         angle_diff = max(angle_diff, _angle_diff(wheel_angle, ticks, last_tick))
-    return path, n_frames, angle_diff, float("nan") if w is None else w.last_cpu_s
+    return path, n_frames, angle_diff, (float("nan"), 0) if w is None else (w.last_cpu_s, w.last_deferred)
 
 
 def _angle_diff(angle: float | None, ticks: dict[str, np.ndarray], tick: int) -> float:

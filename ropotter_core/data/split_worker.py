@@ -8,9 +8,10 @@ the GIL most of the time; a thread next to the estimator gained nothing measurab
 it is where the work divides about evenly and the data crossing is small (a frame's ~2k clay
 points, two centroids and an angle estimate, ~60 kB, instead of its 380 kB of images). Measured in
 CPU time per session second (shared machine): serial ~70-80 ms; tracker and finger test in the
-replaying process 45 / worker 36; both in the worker 35 / 40; the finger test of every other tick
-left to the replaying process (``split(defer_finger=True)``, which ``merge`` finishes exactly as
-``split`` would have) evens them out.
+replaying process 45 / worker 36; both in the worker 35 / 40. The crop's finger test (~6 ms) is the
+balance weight: the worker leaves it to the replaying process (``split(defer_finger=True)``, which
+``merge`` finishes exactly as ``split`` would have) while that process keeps up, and does it itself
+when that one falls behind, so the two stay even on any machine.
 
 The worker is forked once and reused by later replays of the same process (a fork costs ~15 ms, a
 spawned interpreter ~0.5 s of imports); it never touches zarr (chunk files are read by
@@ -70,10 +71,13 @@ def freed_memory_kept():
             libc.malloc_trim(0)
 
 
-_DONE = b"done:"  # + the job's CPU seconds in the worker (all its threads)
+_DONE = b"done:"  # + the job's CPU seconds in the worker (all its threads), frames whose finger test it left
 
 
-def _serve(ctl, out, *parent_ends) -> None:
+LAG = 12  # frames: a replaying process further behind than this (~1.5 revolutions' bursts) is the slower one
+
+
+def _serve(ctl, out, consumed, *parent_ends) -> None:
     """The worker's loop: for each job, every frame's ``Perception.split`` in order, then a marker."""
     import queue
 
@@ -112,13 +116,18 @@ def _serve(ctl, out, *parent_ends) -> None:
         c0 = time.process_time()
         try:
             perc = Perception(config)
+            sent, last_tick, defer, n_deferred = 0, None, False, 0
             for _, tick, fr, pose in _job_frames(job):
-                # the finger test of every other tick's frames is left to the replaying process's
-                # merge: it balances the two (all of it there, ~6 ms a session second, would tip it
-                # over); by tick, so each finger pose is turned into a segment in one process only
-                sp = perc.split(fr, pose, defer_finger=tick % 2 == 1)
+                if tick != last_tick:  # per tick: each finger pose becomes a segment in one process only
+                    # the finger test goes to the replaying process's merge while it keeps up with
+                    # this one (it waits for frames here), else stays here: the two stay balanced
+                    # whatever either costs on this machine (the results do not depend on it)
+                    defer, last_tick = sent - consumed.value < LAG, tick
+                sp = perc.split(fr, pose, defer_finger=defer)
+                n_deferred += sp.finger_pending
                 q.put(pickle.dumps((sp, perc.track(sp, pose)), protocol=pickle.HIGHEST_PROTOCOL))
-            q.put(_DONE + repr(time.process_time() - c0).encode())
+                sent += 1
+            q.put(_DONE + f"{time.process_time() - c0!r} {n_deferred}".encode())
         except BaseException as e:  # the parent re-raises it
             q.put(pickle.dumps(e, protocol=pickle.HIGHEST_PROTOCOL))
     q.put(None)
@@ -140,13 +149,15 @@ class SplitWorker:
         except (ImportError, OSError):
             pass
         ends = (self._ctl, self._out) if ctx.get_start_method() == "fork" else ()
-        self.proc = ctx.Process(target=_serve, args=(ctl_r, out_w, *ends), name="ropotter-replay-split",
-                                daemon=True)
+        self._consumed = ctx.RawValue("q", 0)  # frames of the current job taken by this process (shared)
+        self.proc = ctx.Process(target=_serve, args=(ctl_r, out_w, self._consumed, *ends),
+                                name="ropotter-replay-split", daemon=True)
         self.proc.start()
         ctl_r.close()
         out_w.close()
         self.busy = False
         self.last_cpu_s = float("nan")  # the last job's CPU time in the worker
+        self.last_deferred = 0  # and how many of its frames' finger tests it left to this process
 
     @property
     def alive(self) -> bool:
@@ -158,17 +169,20 @@ class SplitWorker:
         self.busy = True
         finished = False
         try:
+            self._consumed.value = 0
             self._ctl.send((job, config))
             while True:
                 b = self._out.recv_bytes()
                 if b.startswith(_DONE):
-                    self.last_cpu_s = float(b[len(_DONE):])
+                    cpu, deferred = b[len(_DONE):].split()
+                    self.last_cpu_s, self.last_deferred = float(cpu), int(deferred)
                     finished = True
                     return
                 x = pickle.loads(b)
                 if isinstance(x, BaseException):
                     raise x
                 yield x
+                self._consumed.value += 1
         finally:
             self.busy = False
             if not finished:
