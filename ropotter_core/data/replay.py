@@ -204,9 +204,9 @@ def replay_episode(
     """Replay episode ``k`` of ``store`` headless and deterministically; see the module docstring.
 
     ``frames`` False replays the recorded observations (estimator and policy only) even where raw
-    frames were recorded. ``overlap`` (frames mode) True: a second process reads, decodes and splits
-    the frames (``split_worker``) while this one tracks, merges and runs the estimator and the
-    policy; False: all of it here, in turn (the reference path); None (default): the second process
+    frames were recorded. ``overlap`` (frames mode) True: a second process reads, decodes, crops and
+    tracks the frames (``split_worker``) while this one merges the revolutions and runs the
+    estimator and the policy; False: all of it here, in turn (the reference path); None (default): the second process
     whenever this process may use two CPUs. Both give the same report; ``extra["replay_path"]``
     says which ran ("process" or "serial"; serial too where frames must be read through zarr),
     ``extra["cpu_s"]`` this process's CPU time over ``wall_s``, ``extra["worker_cpu_s"]`` the worker's and
