@@ -172,6 +172,8 @@ def _replay_factor(tmp: Path, seconds: float) -> dict:
         out["replay_parent_cpu_ms_per_session_s"] = parent / r.session_s * 1e3
         out["replay_worker_cpu_ms_per_session_s"] = worker / r.session_s * 1e3
         out["replay_serial_cpu_ms_per_session_s"] = cpu_serial / r.session_s * 1e3
+        # the share of frames whose crop finger test the worker left to the replaying process (balance)
+        out["replay_finger_tests_in_parent_fraction"] = r.extra["finger_tests_here"] / max(r.n_frames, 1)
         # what two free cores give: the busier of the two processes sets the pace
         out["replay_two_core_ceiling_realtime_factor"] = r.session_s / max(parent, worker)
     out["live_session_realtime_factor"] = r.session_s / live  # the same session rendered + perceived live
