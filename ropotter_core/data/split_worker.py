@@ -216,7 +216,10 @@ def worker() -> SplitWorker | None:
     if _WORKER is not None and not _WORKER.alive:
         _WORKER.close(kill=True)
     if _WORKER is None:
-        _WORKER = SplitWorker()
+        try:
+            _WORKER = SplitWorker()
+        except OSError:  # no process to be had (limits, no fork): the replay runs serially
+            return None
     return _WORKER
 
 
