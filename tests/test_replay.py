@@ -246,3 +246,29 @@ def test_direct_reads_equal_zarr_reads_fill_values_included(recorded, tmp_path):
             assert x[key].tobytes() == y[key].tobytes(), key
     assert np.isnan(got[0]["t"]).all() and not got[0]["wheel_angle_valid"].any() and (got[1]["tick"] == 0).all()
     assert a.frame_attrs(0, "top") == dict(b.frames_group(0, "top").attrs)
+
+
+def test_the_worker_waits_for_a_slow_replaying_process(monkeypatch):
+    """A worker at most AHEAD frames ahead (bounded memory) still delivers every frame, in order,
+    exactly as the serial path splits and tracks them."""
+    import time
+    from pathlib import Path
+
+    from ropotter_core.data import split_worker
+    from ropotter_core.data.replay import _frame_job, _job_frames
+    from ropotter_core.perception import Perception
+
+    st = EpisodeStore.open(Path(__file__).parent / "data" / "replay_session.zarr")
+    job = _frame_job(st, 0)
+    monkeypatch.setattr(split_worker, "AHEAD", 2)  # the forked worker inherits it
+    w = split_worker.SplitWorker()
+    try:
+        ref = Perception()
+        for (_, _, fr, pose), (sp, tr) in zip(_job_frames(job), w.splits(job, ref.config), strict=True):
+            want = ref.split(fr, pose, defer_finger=sp.finger_pending)
+            assert sp.clay.tobytes() == want.clay.tobytes() and tr.wheel_angle == ref.track(want, pose).wheel_angle
+            time.sleep(0.003)
+        assert w.alive and w.last_cpu_s > 0
+    finally:
+        w.close()
+    assert not w.alive

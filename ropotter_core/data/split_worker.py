@@ -75,6 +75,7 @@ _DONE = b"done:"  # + the job's CPU seconds in the worker (all its threads), fra
 
 
 LAG = 12  # frames: a replaying process further behind than this (~1.5 revolutions' bursts) is the slower one
+AHEAD = 256  # frames (~15 MB) the worker may run ahead of a slower replaying process (a policy) at most
 
 
 def _serve(ctl, out, consumed, *parent_ends) -> None:
@@ -83,6 +84,7 @@ def _serve(ctl, out, consumed, *parent_ends) -> None:
 
     for c in parent_ends:  # forked: without this the worker would keep its own pipes open (no EOF)
         c.close()
+    parent = os.getppid()
 
     import numcodecs
 
@@ -127,6 +129,10 @@ def _serve(ctl, out, consumed, *parent_ends) -> None:
                 n_deferred += sp.finger_pending
                 q.put(pickle.dumps((sp, perc.track(sp, pose)), protocol=pickle.HIGHEST_PROTOCOL))
                 sent += 1
+                while sent - consumed.value > AHEAD:  # bounded memory; an orphaned worker quits
+                    if os.getppid() != parent:
+                        return
+                    time.sleep(0.002)
             q.put(_DONE + f"{time.process_time() - c0!r} {n_deferred}".encode())
         except BaseException as e:  # the parent re-raises it
             q.put(pickle.dumps(e, protocol=pickle.HIGHEST_PROTOCOL))
