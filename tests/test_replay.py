@@ -272,3 +272,17 @@ def test_the_worker_waits_for_a_slow_replaying_process(monkeypatch):
     finally:
         w.close()
     assert not w.alive
+
+
+def test_fewer_images_than_frame_rows_is_an_error_naming_the_key(recorded, tmp_path):
+    import json
+    import shutil
+
+    p = tmp_path / "short.zarr"
+    shutil.copytree(recorded, p)
+    meta_file = p / "frames" / "episode_0" / "side" / "color" / ".zarray"
+    meta = json.loads(meta_file.read_text())
+    meta["shape"][0] -= 3
+    meta_file.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"frames/episode_0/side/color.*frames"):
+        replay_episode(EpisodeStore.open(p), 0)

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ropotter_core.data.store import EpisodeStore
+from ropotter_core.data.store import EpisodeStore, StoreError
 from ropotter_core.types import CameraFrame, CameraIntrinsics, Observation, Pose
 
 BATCH = 64  # frames read per call where a layout must go through zarr
@@ -87,6 +87,10 @@ def _frame_job(store: EpisodeStore, k: int) -> FrameJob:
         scale.append(float(a["depth_scale"]))
         small.append(store.read_frames(k, cam, ["seq", "tick", "t", "index", "T_W_C", "finger_pose"]))
         readers.append(store.frame_readers(k, cam))
+        for r in readers[-1] or ():
+            if r.shape[0] < len(small[-1]["seq"]):  # a chunk past the end would read as fill values
+                raise StoreError(f"{store.path}: key '{r.key}' holds {r.shape[0]} frames, its 'seq' "
+                                 f"{len(small[-1]['seq'])}")
     order = [(int(q), ci, j) for ci, sm in enumerate(small) for j, q in enumerate(sm["seq"])]
     order = np.array(sorted(order), dtype=np.int64).reshape(-1, 3)
     return FrameJob(tuple(cams), tuple(intr), tuple(scale), tuple(small), order,
