@@ -162,6 +162,7 @@ class SplitWorker:
         ctl_r.close()
         out_w.close()
         self.busy = False
+        self.owner = os.getpid()
         self.last_cpu_s = float("nan")  # the last job's CPU time in the worker
         self.last_deferred = 0  # and how many of its frames' finger tests it left to this process
 
@@ -217,6 +218,8 @@ def worker() -> SplitWorker | None:
     """The process's replay worker, started on first use (a fresh one if the last one died); None
     while it is serving another replay of this process (that replay then runs serially)."""
     global _WORKER
+    if _WORKER is not None and _WORKER.owner != os.getpid():  # inherited by a fork: not ours to use
+        _WORKER = None
     if _WORKER is not None and _WORKER.busy:
         return None
     if _WORKER is not None and not _WORKER.alive:
@@ -230,7 +233,7 @@ def worker() -> SplitWorker | None:
 
 
 def _stop() -> None:
-    if _WORKER is not None:
+    if _WORKER is not None and _WORKER.owner == os.getpid():
         _WORKER.close()
 
 
