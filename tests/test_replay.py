@@ -264,7 +264,10 @@ def test_the_worker_waits_for_a_slow_replaying_process(monkeypatch):
     w = split_worker.SplitWorker()
     try:
         ref = Perception()
-        for (_, _, fr, pose), (sp, tr) in zip(_job_frames(job), w.splits(job, ref.config), strict=True):
+        for (_, _, fr, pose), (sp, tr, wpose) in zip(_job_frames(job), w.splits(job, ref.config), strict=True):
+            assert (wpose is None) == (pose is None)
+            assert pose is None or (wpose.position.tobytes(), wpose.quat_wxyz.tobytes()) == (
+                pose.position.tobytes(), pose.quat_wxyz.tobytes())
             want = ref.split(fr, pose, defer_finger=sp.finger_pending)
             assert sp.clay.tobytes() == want.clay.tobytes() and tr.wheel_angle == ref.track(want, pose).wheel_angle
             time.sleep(0.003)

@@ -160,10 +160,9 @@ def _split_stream(job: FrameJob, w: Any, config: Any):
     """Yield (seq, tick, (FrameSplit, FrameTrack), finger Pose | None) in recorded order, split and
     tracked by worker ``w``."""
     splits = w.splits(job, config)
-    pose = _poses()
     for seq, ci, j in job.order.tolist():
-        sm = job.small[ci]
-        yield seq, int(sm["tick"][j]), next(splits), pose(sm["finger_pose"][j])
+        sp, tr, pose = next(splits)
+        yield seq, int(job.small[ci]["tick"][j]), (sp, tr), pose
     for _ in splits:
         raise RuntimeError("the replay worker sent more frames than the episode holds")
 

@@ -127,7 +127,8 @@ def _serve(ctl, out, consumed, *parent_ends) -> None:
                     defer, last_tick = sent - consumed.value < LAG, tick
                 sp = perc.split(fr, pose, defer_finger=defer)
                 n_deferred += sp.finger_pending
-                q.put(pickle.dumps((sp, perc.track(sp, pose)), protocol=pickle.HIGHEST_PROTOCOL))
+                # the pose travels too: unpickling one is ~10x cheaper than building it again there
+                q.put(pickle.dumps((sp, perc.track(sp, pose), pose), protocol=pickle.HIGHEST_PROTOCOL))
                 sent += 1
                 while sent - consumed.value > AHEAD:  # bounded memory; an orphaned worker quits
                     if os.getppid() != parent:
@@ -142,7 +143,7 @@ def _serve(ctl, out, consumed, *parent_ends) -> None:
 
 class SplitWorker:
     """The replay worker process: ``splits(job, config)`` yields each frame's ``(FrameSplit,
-    FrameTrack)`` in order."""
+    FrameTrack, finger Pose | None)`` in order."""
 
     def __init__(self) -> None:
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
