@@ -94,6 +94,11 @@ def test_replay_cli_json_and_observation_mode(recorded, tmp_path, capsys):
     assert main(["replay", str(recorded), "--episode", "0", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["identical"] and out["realtime_factor"] > 0
+    # --serial: the one-process reference path, the same streams
+    assert main(["replay", str(recorded), "--episode", "0", "--serial", "--json"]) == 0
+    serial = json.loads(capsys.readouterr().out)
+    assert serial["replay_path"] == "serial" and serial["identical"]
+    assert serial["diffs"] == out["diffs"] and serial["n_obs_replayed"] == out["n_obs_replayed"]
     # an episode without raw frames replays its observations through the estimator
     st = EpisodeStore.open(recorded)
     dst = EpisodeStore.create(tmp_path / "noframes.zarr")

@@ -16,6 +16,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--observations", action="store_true",
                    help="replay the recorded observations (estimator, policy) even where raw frames were recorded")
     p.add_argument("--workers", type=int, default=2, help="processes for several episodes (default 2)")
+    p.add_argument("--serial", action="store_true",
+                   help="one process per episode (the reference path; default: frames are read and cropped in a "
+                        "second process when 2+ CPUs are free)")
     p.add_argument("--json", action="store_true")
 
 
@@ -31,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     eps = [args.episode] if args.episode is not None else None
     reports = replay_store(args.session, eps, args.policy, not args.no_estimator, args.workers,
-                           progress=not args.json and eps is None, frames=not args.observations)
+                           progress=not args.json and eps is None, frames=not args.observations,
+                           overlap=False if args.serial else None)
     ok = all(r["identical"] for r in reports)
     res = reports[0] if len(reports) == 1 else {
         "episodes": reports, "identical": ok,

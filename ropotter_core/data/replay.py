@@ -354,25 +354,27 @@ def _angle_diff(angle: float | None, ticks: dict[str, np.ndarray], tick: int) ->
 
 
 def _replay_one(args: tuple) -> dict:
-    path, k, policy_path, estimator, frames = args
+    path, k, policy_path, estimator, frames, overlap = args
     policy = None
     if policy_path:
         from ropotter_core.policy.inference import DiffusionPolicy
 
         policy = DiffusionPolicy.from_checkpoint(policy_path, seed=0)
     return replay_episode(EpisodeStore.open(path, "r"), k, policy=policy, estimator=estimator,
-                          frames=frames).as_dict()
+                          frames=frames, overlap=overlap).as_dict()
 
 
 def replay_store(path, episodes: list[int] | None = None, policy_path: str | None = None, estimator: bool = True,
-                 workers: int = 1, progress: bool = False, frames: bool = True) -> list[dict]:
+                 workers: int = 1, progress: bool = False, frames: bool = True,
+                 overlap: bool | None = None) -> list[dict]:
     """Replay several episodes, one process per episode at a time on ``workers`` cores (episodes are
-    independent: each starts from a fresh perception and estimator, so the results do not depend on it)."""
+    independent: each starts from a fresh perception and estimator, so the results do not depend on it).
+    ``overlap`` as in ``replay_episode`` (False: the one-process reference path)."""
     store = EpisodeStore.open(path, "r")
     eps = list(range(store.n_episodes)) if episodes is None else list(episodes)
     for k in eps:
         store.episode(k)  # ValueError before any work for an index out of range
-    jobs = [(str(path), k, policy_path, estimator, frames) for k in eps]
+    jobs = [(str(path), k, policy_path, estimator, frames, overlap) for k in eps]
     bar = None
     if progress:
         from tqdm import tqdm
