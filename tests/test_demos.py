@@ -99,3 +99,30 @@ def test_tall_expert_reaches_the_goal_on_the_simulated_cell():
     assert ex.done and not rep.missed and "slumped" not in rep.phases
     assert abs(od - 0.07) < 0.003 and abs(h - 0.07) < 0.003
     assert len(ex.pass_log) >= 3  # it measured before every pass
+
+
+def test_rim_clearance_defaults_by_task_and_refuses_bad_values():
+    assert ExpertConfig(task="wide").clearance == pytest.approx(0.004)
+    assert ExpertConfig(task="tall").clearance == pytest.approx(0.015)
+    assert ExpertConfig(task="tall", clearance=0.008).clearance == 0.008
+    for bad in (-0.001, 0.05, float("nan")):
+        with pytest.raises(ValueError, match="rim clearance"):
+            ExpertConfig(task="tall", clearance=bad)
+    with pytest.raises(ValueError, match="rim clearance"):
+        plan_demos("tall", 2, 0.3, rim_clearance=0.2)
+    assert {s.rim_clearance for s in plan_demos("tall", 3, 0.3, rim_clearance=0.012)} == {0.012}
+
+
+@pytest.mark.parametrize("clearance", [0.004, 0.015])
+def test_tall_expert_crosses_the_rim_at_its_clearance(clearance):
+    """Every target over the wall's top (its radius within the wall) stays ``clearance`` above the
+    perceived rim plus the finger's radius: a lower crossing would cut a ring off the wall."""
+    cfg = ExpertConfig(task="tall", mass_kg=0.3, max_passes=3, clearance=clearance)
+    ex = BowlExpert(cfg, seed=1)
+    od, h = 0.07, 0.04
+    targets = _drive(ex, lambda t: _bowl_cloud(od, h, t), 80.0)
+    p = np.array([tg.pose.position for tg in targets])
+    r = np.hypot(p[:, 0], p[:, 1])
+    over = (r > od / 2 - 0.003) & (r < od / 2)
+    assert over.sum() > 3 and "outside" in ex.phases  # it did cross the wall
+    assert p[over, 2].min() >= h + cfg.finger.radius + clearance - 1e-3

@@ -41,6 +41,11 @@ _OPEN_BACK_SCALE = {"wide": 1.0, "tall": 0.0}
 # (_DEPTH_BASE + (1 - _DEPTH_BASE) f) of that
 _PAIR_ECHO = 0.9
 _DEPTH_BASE = 0.35
+# how far above the measured rim the finger moves over it (m), per task. Tall, measured on the cell (40
+# seeds at 300 +- 20 g, session 4): 4 mm gave 35/40 on goal, 3 walls cut through and collapsed; 10 mm
+# 36/40 and 1 collapsed (70.3 +- 1.8 mm tall); 15 mm 36/40 and none collapsed (71.1 +- 1.7 mm, the misses
+# 73-77 mm tall). A policy imitating the crossing is a few mm off, so the margin matters more than the trim
+_RIM_CLEARANCE = {"wide": 0.004, "tall": 0.015}
 
 
 def _depth_share(frac: float) -> float:
@@ -86,7 +91,7 @@ class ExpertConfig:
     tol_h: float = 0.0015  # ... and the height no further than this below the goal
     flag_tol: float = 0.003  # a final bowl further than this from the goal (either measure) is flagged
     max_passes: int = 20
-    clearance: float = 0.004  # above the measured rim when moving over it (m)
+    clearance: float | None = None  # above the measured rim when moving over it (m); None: the task's
     settle_revs: float = 1.05  # an observation must start this many revolutions after a pass ended
     wheel_rate_hz: float = 3.0
     finger: FingerGeometry = field(default_factory=FingerGeometry)
@@ -98,6 +103,10 @@ class ExpertConfig:
             raise ValueError(f"mass_kg must be within 0.05..1.0 kg, got {self.mass_kg}")
         if self.max_passes < 1:
             raise ValueError(f"max_passes must be >= 1, got {self.max_passes}")
+        if self.clearance is None:
+            object.__setattr__(self, "clearance", _RIM_CLEARANCE[self.task])
+        elif not (np.isfinite(self.clearance) and 0.0 <= self.clearance <= 0.03):
+            raise ValueError(f"rim clearance must be within 0..30 mm, got {self.clearance * 1e3:g} mm")
 
 
 @dataclass(frozen=True)
@@ -387,9 +396,8 @@ class BowlExpert:
                 yield _Move(ri, m.height - frac * (m.height - zf), st.speed)
                 # up and across at the height planned from the rim measured before the pair: what the
                 # inside pass raised more than ``clearance`` above it is swept off (a trim), which keeps
-                # each pair's lift small near the goal (sweeps: crossing 15 mm higher instead, 22/24 on
-                # goal and heights 68-75 mm; this way 40/40, 70.2 +- 1.2 mm) at the cost of a rare cut
-                # ring that slumps (2 of 40 in the simulator; labelled failure by ground truth)
+                # each pair's lift small near the goal; too low a crossing cuts a ring off the wall, which
+                # then slumps (see _RIM_CLEARANCE)
                 yield _Move(ri, zc, st.speed)
             self.phases.append("outside")
             ro = max(R, m.outer_diameter / 2 - st.draw_in) + rho

@@ -30,10 +30,12 @@ class DemoSpec:
     task: str
     mass_kg: float
     seed: int
+    rim_clearance: float | None = None  # the expert's clearance over the rim (m); None: the task's default
 
 
-def plan_demos(task: str, n: int, mass_kg: float, mass_jitter_kg: float = 0.0, seed: int = 0) -> list[DemoSpec]:
-    """The demos to make; ValueError on a bad task, count or mass."""
+def plan_demos(task: str, n: int, mass_kg: float, mass_jitter_kg: float = 0.0, seed: int = 0,
+               rim_clearance: float | None = None) -> list[DemoSpec]:
+    """The demos to make; ValueError on a bad task, count, mass or clearance."""
     if task not in BOWL_GOALS:
         raise ValueError(f"task must be one of {sorted(BOWL_GOALS)}, got {task!r}")
     if not (isinstance(n, int) and n >= 1):
@@ -43,22 +45,24 @@ def plan_demos(task: str, n: int, mass_kg: float, mass_jitter_kg: float = 0.0, s
     lo, hi = mass_kg - mass_jitter_kg, mass_kg + mass_jitter_kg
     if lo < 0.1 or hi > 0.6:
         raise ValueError(f"clay mass range {lo * 1e3:.0f}..{hi * 1e3:.0f} g is outside 100..600 g")
+    ExpertConfig(task=task, mass_kg=mass_kg, clearance=rim_clearance)  # refuses a bad clearance before any work
     out = []
     for i in range(n):
         rng = np.random.default_rng([seed + i, 7])
         m = float(mass_kg + rng.uniform(-mass_jitter_kg, mass_jitter_kg)) if mass_jitter_kg > 0 else float(mass_kg)
-        out.append(DemoSpec(i, task, round(m, 6), seed + i))
+        out.append(DemoSpec(i, task, round(m, 6), seed + i, rim_clearance))
     return out
 
 
 def run_demo(spec: DemoSpec, recorder: Recorder, kinematics: Any = None, max_seconds: float = 180.0) -> dict:
     """One expert bowl, recorded as one episode. Returns what happened (perceived and true, mm)."""
-    expert = BowlExpert(ExpertConfig(task=spec.task, mass_kg=spec.mass_kg), seed=spec.seed)
+    expert = BowlExpert(ExpertConfig(task=spec.task, mass_kg=spec.mass_kg, clearance=spec.rim_clearance), seed=spec.seed)
     session = Session(SessionConfig(task=spec.task, mass_kg=spec.mass_kg, seed=spec.seed),
                       input_source=expert, recorder=recorder, kinematics=kinematics)
     goal = BOWL_GOALS[spec.task]
     recorder.start(spec.task, spec.mass_kg, seed=spec.seed, operator="scripted-expert", source="expert", goal=goal,
-                   extra={"style": asdict(expert.style), "demo_index": spec.index})
+                   extra={"style": asdict(expert.style), "demo_index": spec.index,
+                          "rim_clearance_m": expert.config.clearance})
     t0 = time.perf_counter()
     session.run(until=lambda _: expert.done, max_seconds=max_seconds)
     wall = time.perf_counter() - t0
@@ -115,9 +119,10 @@ def generate(
     force: bool = False,
     seed: int = 0,
     progress: bool = True,
+    rim_clearance: float | None = None,
 ) -> dict:
     """Make ``n`` demos into a new store at ``out`` (refused if it exists, unless ``force``)."""
-    specs = plan_demos(task, n, mass_kg, mass_jitter_kg, seed)
+    specs = plan_demos(task, n, mass_kg, mass_jitter_kg, seed, rim_clearance)
     if not (isinstance(workers, int) and workers >= 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     out = Path(out)
