@@ -43,7 +43,7 @@ _PAIR_ECHO = 0.9
 _DEPTH_BASE = 0.35
 # how far above the measured rim the finger moves over it (m), per task. Tall, measured on the cell (40
 # seeds at 300 +- 20 g, session 4): 4 mm gave 35/40 on goal, 3 walls cut through and collapsed; 10 mm
-# 36/40 and 1 collapsed (70.3 +- 1.8 mm tall); 15 mm 36/40 and none collapsed (71.1 +- 1.7 mm, the misses
+# 36/40 and 1 collapsed (70.3 +- 1.7 mm tall); 15 mm 36/40 and none collapsed (71.1 +- 1.7 mm, the misses
 # 73-77 mm tall). A policy imitating the crossing is a few mm off, so the margin matters more than the trim
 _RIM_CLEARANCE = {"wide": 0.004, "tall": 0.015}
 
