@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-every", type=int, default=500, help="steps between OUT/latest.pt saves")
     p.add_argument("--down-dims", type=_dims, default=None, help="UNet widths, e.g. 64,128 (the default)")
     p.add_argument("--horizon", type=int, default=None, help="actions predicted per chunk (default 8)")
-    p.add_argument("--n-obs-steps", type=int, default=None, help="observations conditioned on (default 1)")
+    p.add_argument("--n-obs-steps", type=int, default=None, help="observations conditioned on, one per revolution (default 2)")
     p.add_argument("--n-action-steps", type=int, default=None, help="actions executed per chunk (default 8)")
     p.add_argument(
         "--task", choices=("wide", "tall"), default=None, help="train on this task's episodes only"
