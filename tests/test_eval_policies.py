@@ -110,6 +110,24 @@ def test_load_demos_and_bad_flags(setup, tmp_path):
     assert main(["eval", "policies", "--methods", "pointnet", "--out", str(tmp_path / "x")]) == 2
 
 
+def test_a_rollout_runs_on_a_fixed_thread_count_whatever_the_caller_set(setup):
+    """Its outcome depends on torch's thread count (the closed loop amplifies rounding), so the job pins it:
+    results must not change with --workers or the machine's cores. The caller's setting is restored."""
+    import torch
+
+    from ropotter_core.eval.policy_eval import ROLLOUT_THREADS, rollout_job
+
+    job = {"key": "2d_wide_300g_s0", "method": "2d", "task": "wide", "mass_kg": 0.3, "seed": 0, "seconds": 0.4,
+           "latency_ms": 30.0, "checkpoint": str(setup["ckpts"] / "2d_wide" / "policy.pt")}
+    torch.set_num_threads(2)
+    try:
+        res = rollout_job(job)
+        assert res["torch_threads"] == ROLLOUT_THREADS == 1
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(1)
+
+
 def test_failures_are_classified_from_the_rollout():
     base = {"outer_diameter_mm": 90.0, "height_mm": 55.0, "initial_od_mm": 70.0, "initial_height_mm": 45.0,
             "chunks": 10, "safety_notes": {"step limited 5.0 -> 4.0 mm": 3}}

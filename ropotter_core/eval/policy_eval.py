@@ -167,8 +167,27 @@ def classify_failures(res: dict) -> list[str]:
     return out
 
 
+# torch threads per rollout. The closed loop amplifies float rounding: the same job on 1 and on 2 threads
+# ended 69.9 x 68.5 mm (finished) and 78.9 x 66.5 mm (max time) (session 5, RoPotter-2D tall, 300 g, seed 0),
+# so a rollout's thread count is fixed here and results do not depend on --workers or the machine's cores
+ROLLOUT_THREADS = 1
+
+
 def rollout_job(job: dict) -> dict:
     """Sweep job: load the checkpoint, roll it out in the simulated cell, return the summary + final cloud."""
+    import torch
+
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(ROLLOUT_THREADS)
+    try:
+        return _rollout(job)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _rollout(job: dict) -> dict:
+    import torch
+
     from ropotter_core.cell import Cell, CellConfig
     from ropotter_core.policy.inference import DiffusionPolicy
     from ropotter_core.policy.rollout import RolloutConfig, run_rollout
@@ -186,6 +205,7 @@ def rollout_job(job: dict) -> dict:
     out["final_points"] = np.zeros((0, 3), np.float32) if rep.final_points is None else np.asarray(rep.final_points, np.float32)
     out["trace"] = np.zeros((0, 4)) if rep.trace is None else np.asarray(rep.trace, np.float32)
     out["perceived"] = np.zeros((0, 3)) if rep.perceived is None else np.asarray(rep.perceived, np.float32)
+    out["torch_threads"] = torch.get_num_threads()
     return out
 
 
@@ -306,6 +326,7 @@ def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
     seconds = task_seconds(cfg, demos)
     jobs = plan_jobs(cfg, usable, seconds)
     sweep = run_sweep(jobs, cfg.out / "rollouts", "ropotter_core.eval.policy_eval:rollout_job", workers=cfg.workers,
+                      threads_per_worker=ROLLOUT_THREADS,
                       resume=cfg.resume, progress=cfg.progress, desc="eval policies", run_missing=cfg.run_missing)
     for k, msg in sweep.failed.items():
         problems.append(f"rollout {k} raised {msg}")
