@@ -102,7 +102,7 @@ def test_tall_expert_reaches_the_goal_on_the_simulated_cell():
 
 
 def test_rim_clearance_defaults_by_task_and_refuses_bad_values():
-    assert ExpertConfig(task="wide").clearance == pytest.approx(0.004)
+    assert ExpertConfig(task="wide").clearance == pytest.approx(0.015)
     assert ExpertConfig(task="tall").clearance == pytest.approx(0.015)
     assert ExpertConfig(task="tall", clearance=0.008).clearance == 0.008
     for bad in (-0.001, 0.05, float("nan")):

@@ -44,8 +44,11 @@ _DEPTH_BASE = 0.35
 # how far above the measured rim the finger moves over it (m), per task. Tall, measured on the cell (40
 # seeds at 300 +- 20 g, session 4): 4 mm gave 35/40 on goal, 3 walls cut through and collapsed; 10 mm
 # 36/40 and 1 collapsed (70.3 +- 1.7 mm tall); 15 mm 36/40 and none collapsed (71.1 +- 1.7 mm, the misses
-# 73-77 mm tall). A policy imitating the crossing is a few mm off, so the margin matters more than the trim
-_RIM_CLEARANCE = {"wide": 0.004, "tall": 0.015}
+# 73-77 mm tall). A policy imitating the crossing is a few mm off, so the margin matters more than the trim.
+# Wide (session 5, 40 seeds each): 4 mm 38/40 on goal, 10 mm 37/40, 15 mm 36/40, all 40/40 within 5 mm; a
+# RoPotter-2D policy trained on 4 mm demos tore all three 350 g walls (its crossing, learned at 300 g, cut
+# the taller wall), trained on 15 mm demos none of 9 rollouts at 250-350 g collapsed
+_RIM_CLEARANCE = {"wide": 0.015, "tall": 0.015}
 
 
 def _depth_share(frac: float) -> float:
