@@ -26,6 +26,7 @@ import numpy as np
 
 from ropotter_core.eval.chamfer import bcd_mm
 from ropotter_core.eval.sweep import job_key, run_sweep
+from ropotter_core.policy.threads import ROLLOUT_THREADS
 
 METHODS: dict[str, str] = {"dp3": "DP3", "2d": "RoPotter-2D", "mesh": "RoPotter-Mesh"}
 TASKS: dict[str, tuple[float, float]] = {"wide": (0.100, 0.060), "tall": (0.070, 0.070)}
@@ -165,12 +166,6 @@ def classify_failures(res: dict) -> list[str]:
     if res.get("estopped") or any(k.startswith(("e-stop", "refused")) for k in notes):
         out.append("safety_stop")
     return out
-
-
-# torch threads per rollout. The closed loop amplifies float rounding: the same job on 1 and on 2 threads
-# ended 69.9 x 68.5 mm (finished) and 78.9 x 66.5 mm (max time) (session 5, RoPotter-2D tall, 300 g, seed 0),
-# so a rollout's thread count is fixed here and results do not depend on --workers or the machine's cores
-ROLLOUT_THREADS = 1
 
 
 def rollout_job(job: dict) -> dict:

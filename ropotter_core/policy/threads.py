@@ -5,6 +5,12 @@ from __future__ import annotations
 import os
 import sys
 
+# torch threads per closed-loop rollout. The loop amplifies float rounding: the same rollout job on 1 and
+# on 2 threads ended 69.9 x 68.5 mm (finished) and 78.9 x 66.5 mm (max time) (session 5, RoPotter-2D
+# tall, 300 g, seed 0; two runs on 1 thread were identical). So rollouts use a fixed count, and their
+# results do not depend on --workers or the machine's cores.
+ROLLOUT_THREADS = 1
+
 
 def prefer_passive_openmp() -> str:
     """Let idle OpenMP threads sleep instead of spin, unless the user chose (OMP_WAIT_POLICY is set).
