@@ -46,8 +46,8 @@ _DEPTH_BASE = 0.35
 # 36/40 and 1 collapsed (70.3 +- 1.7 mm tall); 15 mm 36/40 and none collapsed (71.1 +- 1.7 mm, the misses
 # 73-77 mm tall). A policy imitating the crossing is a few mm off, so the margin matters more than the trim.
 # Wide (session 5, 40 seeds each): 4 mm 38/40 on goal, 10 mm 37/40, 15 mm 36/40, all 40/40 within 5 mm; a
-# RoPotter-2D policy trained on 4 mm demos tore all three 350 g walls (its crossing, learned at 300 g, cut
-# the taller wall), trained on 15 mm demos none of 9 rollouts at 250-350 g collapsed
+# RoPotter-2D policy trained on 4 mm demos tore 5 of 10 walls at 350 g (its crossing, learned at 300 g, cut
+# the taller wall), trained on 15 mm demos none of 30 at 250-350 g collapsed (4 mm: 6 of 30; docs/demos.md)
 _RIM_CLEARANCE = {"wide": 0.015, "tall": 0.015}
 
 
