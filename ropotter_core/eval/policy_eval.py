@@ -175,14 +175,12 @@ def rollout_job(job: dict) -> dict:
     threads_before = torch.get_num_threads()
     torch.set_num_threads(ROLLOUT_THREADS)
     try:
-        return _rollout(job)
+        return {**_rollout(job), "torch_threads": torch.get_num_threads()}
     finally:
         torch.set_num_threads(threads_before)
 
 
 def _rollout(job: dict) -> dict:
-    import torch
-
     from ropotter_core.cell import Cell, CellConfig
     from ropotter_core.policy.inference import DiffusionPolicy
     from ropotter_core.policy.rollout import RolloutConfig, run_rollout
@@ -200,7 +198,6 @@ def _rollout(job: dict) -> dict:
     out["final_points"] = np.zeros((0, 3), np.float32) if rep.final_points is None else np.asarray(rep.final_points, np.float32)
     out["trace"] = np.zeros((0, 4)) if rep.trace is None else np.asarray(rep.trace, np.float32)
     out["perceived"] = np.zeros((0, 3)) if rep.perceived is None else np.asarray(rep.perceived, np.float32)
-    out["torch_threads"] = torch.get_num_threads()
     return out
 
 
