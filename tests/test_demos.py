@@ -126,3 +126,31 @@ def test_tall_expert_crosses_the_rim_at_its_clearance(clearance):
     over = (r > od / 2 - 0.003) & (r < od / 2)
     assert over.sum() > 3 and "outside" in ex.phases  # it did cross the wall
     assert p[over, 2].min() >= h + cfg.finger.radius + clearance - 1e-3
+
+
+def test_hesitation_stops_the_finger_partway_along_moves_and_changes_nothing_else():
+    """A hesitating expert holds still for 0.1-0.3 s in the middle of long moves (not only at their ends),
+    keeps its style, and without hesitation makes exactly the demo it made before the option existed."""
+    clouds = lambda t: _bowl_cloud(0.07, 0.04, t)  # noqa: E731
+    base = _drive(BowlExpert(ExpertConfig(task="tall", mass_kg=0.3, max_passes=3), seed=1), clouds, 80.0)
+    again = _drive(BowlExpert(ExpertConfig(task="tall", mass_kg=0.3, max_passes=3, hesitation=0.0), seed=1), clouds, 80.0)
+    assert np.array_equal([x.pose.position for x in base], [x.pose.position for x in again])
+
+    ex = BowlExpert(ExpertConfig(task="tall", mass_kg=0.3, max_passes=3, hesitation=1.0), seed=1)
+    assert ex.style == BowlExpert(ExpertConfig(task="tall", mass_kg=0.3), seed=1).style
+    hes = _drive(ex, clouds, 80.0)
+    assert ex.done and ex.hesitations >= 5
+    def short_stops(targets) -> int:
+        """Runs of 2-8 still ticks (0.08-0.32 s) between moving ticks (the expert adds no tremor holding)."""
+        p = np.array([x.pose.position for x in targets])
+        still = np.r_[False, np.linalg.norm(np.diff(p, axis=0), axis=1) < 1e-4, False]
+        edges = np.flatnonzero(np.diff(still.astype(int)))
+        return int(sum(2 <= j - k <= 8 for k, j in zip(edges[::2], edges[1::2], strict=True)))
+
+    assert short_stops(hes) >= short_stops(base) + ex.hesitations - 1  # one more stop per hesitation
+    assert len(hes) > len(base)  # the stops cost time
+    with pytest.raises(ValueError, match="hesitation"):
+        ExpertConfig(task="tall", hesitation=1.5)
+    with pytest.raises(ValueError, match="hesitation"):
+        plan_demos("tall", 2, 0.3, hesitation=-0.1)
+    assert {s.hesitation for s in plan_demos("wide", 3, 0.3, hesitation=0.3)} == {0.3}

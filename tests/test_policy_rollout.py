@@ -106,3 +106,31 @@ def test_demonstrated_bowls_are_each_episodes_last_observation(store):
     d = zarr.open_group(str(store), mode="r")["data"]
     assert len(bowls) == 2
     np.testing.assert_array_equal(bowls[1], d["point_cloud"][56])  # episode 2: ticks 32..63, fresh every 8
+
+
+def test_probe_samples_the_chunk_a_rollout_planned_and_leaves_the_policy_as_it_was(store, tmp_path, capsys):
+    """`ropotter eval probe`: the input of the chunk planned at --at, sampled many times; the scheduler is
+    restored; an older state moved up (the finger coming down) changes what the network is given."""
+    from ropotter_core.eval.chunk_probe import probe
+
+    ckpt = _train_cli(store, tmp_path / "run", "2d", capsys)
+    pol = DiffusionPolicy.from_checkpoint(ckpt, seed=0)
+    steps_before = list(pol.core.infer_scheduler.timesteps)
+    cfg = RolloutConfig(task="wide", mass_kg=0.3, seconds=1.5, latency_ms=30.0, stop=None)
+    res = probe(pol, cfg, 0.6, samples=8, ddim_steps=(2, 5), history_shift_m=(-0.02, 0.0, 0.02))
+    assert 0.6 <= res.t_s < 1.5 and res.samples == 8 and res.steps_ahead == pol.cfg.n_action_steps
+    assert [c.label for c in res.by_ddim_steps] == ["2 DDIM steps", "5 DDIM steps"]
+    for c in (*res.by_ddim_steps, *res.by_history_shift):
+        assert list(c.dz_mm) == sorted(c.dz_mm) and list(c.dr_mm) == sorted(c.dr_mm)
+    shifted = {c.label: c.dz_mm for c in res.by_history_shift}
+    assert shifted["older state +20 mm"] != shifted["older state -20 mm"]
+    assert list(pol.core.infer_scheduler.timesteps) == steps_before
+    with pytest.raises(ValueError, match="probe time"):
+        probe(pol, cfg, 2.0)
+    with pytest.raises(ValueError, match="DDIM steps"):
+        probe(pol, cfg, 0.6, ddim_steps=(0,))
+
+    argv = f"eval probe --checkpoint {ckpt} --task wide --mass 300 --at 0.6 --samples 4 --ddim-steps 2 --json"
+    assert main(argv.split()) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["samples"] == 4 and len(out["by_ddim_steps"]) == 1 and len(out["by_history_shift"]) == 3

@@ -14,7 +14,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="processes (default 2: both cores)")
     p.add_argument("--seed", type=int, default=0, help="demo i uses seed SEED + i")
     p.add_argument("--rim-clearance", type=float, default=None, metavar="MM",
-                   help="how far above the measured rim the expert moves over it (default: wide 4, tall 15 mm)")
+                   help="how far above the measured rim the expert moves over it (default 15 mm)")
+    p.add_argument("--hesitation", type=float, default=0.0, metavar="P",
+                   help="chance (0-1) that the expert stops 0.1-0.3 s partway along a move of 10 mm or more, as a "
+                        "hand on a gamepad does (default 0; docs/demos.md says why a policy learns from it)")
     p.add_argument("--no-frames", action="store_true", help="do not record raw camera frames")
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -28,7 +31,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--n must be >= 1, got {args.n}")
     res = generate(args.out, args.task, args.n, args.mass / 1e3, args.mass_jitter / 1e3, workers=args.workers,
                    frames=not args.no_frames, force=args.force, seed=args.seed, progress=True,
-                   rim_clearance=None if args.rim_clearance is None else args.rim_clearance / 1e3)
+                   rim_clearance=None if args.rim_clearance is None else args.rim_clearance / 1e3,
+                   hesitation=args.hesitation)
     if not args.json:
         for d in res["demos"]:
             od = "n/a" if d["od_mm"] is None else f"{d['od_mm']:.1f}"

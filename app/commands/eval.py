@@ -147,8 +147,41 @@ def _run_policies(args: argparse.Namespace) -> dict:
                                made_with=tuple(args.made_with))
 
 
+def _add_probe(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, help="policy.pt")
+    p.add_argument("--task", default="tall", choices=("wide", "tall"))
+    p.add_argument("--mass", type=float, default=300.0, help="clay mass, g")
+    p.add_argument("--seed", type=int, default=0, help="rollout seed (as in `eval policies`: seed N is rollout sN)")
+    p.add_argument("--at", type=float, required=True, help="cell time of the chunk to probe, s")
+    p.add_argument("--samples", type=int, default=64, help="chunks sampled from that input")
+    p.add_argument("--ddim-steps", default="10,30,100", help="comma-separated DDIM step counts")
+    p.add_argument("--history-shift", default="-23,0,23", metavar="MM",
+                   help="comma-separated heights of the older states above the newest, mm (23: the demos' pass speed)")
+    p.add_argument("--latency-ms", type=float, default=30.0, help="chunk delivery latency, ms (as `eval policies`)")
+
+
+def _run_probe(args: argparse.Namespace) -> dict:
+    from ropotter_core.eval.chunk_probe import probe
+    from ropotter_core.policy.inference import DiffusionPolicy
+    from ropotter_core.policy.rollout import RolloutConfig
+    from ropotter_core.policy.threads import ROLLOUT_THREADS, torch_threads
+
+    try:
+        steps = tuple(int(s) for s in args.ddim_steps.split(",") if s.strip())
+        shifts = tuple(float(s) / 1e3 for s in args.history_shift.split(",") if s.strip())
+    except ValueError as e:
+        raise ValueError(f"--ddim-steps must be integers and --history-shift numbers in mm: {e}") from e
+    with torch_threads(ROLLOUT_THREADS):  # the thread count `eval policies` rolls out on: the same rollout
+        pol = DiffusionPolicy.from_checkpoint(args.checkpoint, seed=args.seed)
+        cfg = RolloutConfig(task=args.task, mass_kg=args.mass / 1e3, seconds=args.at + 1.0, seed=args.seed,
+                            latency_ms=args.latency_ms, stop=None)
+        res = probe(pol, cfg, args.at, samples=args.samples, ddim_steps=steps, history_shift_m=shifts)
+    return {"checkpoint": args.checkpoint, "task": args.task, "mass_g": args.mass, "seed": args.seed, **res.as_dict()}
+
+
 SUITES = {"mesh": ("RoPotter-Mesh reconstruction ablation (Table I)", _add_mesh, _run_mesh)}
 SUITES["policies"] = ("policies against the demonstrated bowls (Table II), Table I, CLIP", _add_policies, _run_policies)
+SUITES["probe"] = ("sample many chunks at one moment of a rollout: why a policy stalls", _add_probe, _run_probe)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -49,6 +49,11 @@ _DEPTH_BASE = 0.35
 # RoPotter-2D policy trained on 4 mm demos tore 5 of 10 walls at 350 g (its crossing, learned at 300 g, cut
 # the taller wall), trained on 15 mm demos none of 30 at 250-350 g collapsed (4 mm: 6 of 30; docs/demos.md)
 _RIM_CLEARANCE = {"wide": 0.015, "tall": 0.015}
+# A hesitation (``ExpertConfig.hesitation``) stops the finger partway along a move for this long (s): shorter
+# than one revolution (1/3 s), so at most one fresh observation falls inside it and the next one sees the
+# finger slow mid-pass -- states a flawless expert never visits and a policy that slows reaches (below)
+_HESITATION_S = (0.1, 0.3)
+_HESITATION_MIN_MOVE = 0.010  # m: only moves along a pass or across the bowl hesitate
 
 
 def _depth_share(frac: float) -> float:
@@ -95,6 +100,12 @@ class ExpertConfig:
     flag_tol: float = 0.003  # a final bowl further than this from the goal (either measure) is flagged
     max_passes: int = 20
     clearance: float | None = None  # above the measured rim when moving over it (m); None: the task's
+    # chance that a move of 10 mm or more stops partway for 0.1-0.3 s, as a hand on a gamepad does. Why:
+    # trained on flawless demos, a policy continues the velocity in its state history (DP3 tall, session 6:
+    # fed an older state 23 mm above it predicts the demos' full-speed pass, fed none it creeps at 4 mm/s),
+    # so once slowed mid-pass it stays slow; hesitations put slow mid-pass states with full-speed
+    # continuations into the demos. 0: none (and the same demos as before the option existed)
+    hesitation: float = 0.0
     settle_revs: float = 1.05  # an observation must start this many revolutions after a pass ended
     wheel_rate_hz: float = 3.0
     finger: FingerGeometry = field(default_factory=FingerGeometry)
@@ -110,6 +121,8 @@ class ExpertConfig:
             object.__setattr__(self, "clearance", _RIM_CLEARANCE[self.task])
         elif not (np.isfinite(self.clearance) and 0.0 <= self.clearance <= 0.03):
             raise ValueError(f"rim clearance must be within 0..30 mm, got {self.clearance * 1e3:g} mm")
+        if not (np.isfinite(self.hesitation) and 0.0 <= self.hesitation <= 1.0):
+            raise ValueError(f"hesitation must be a probability within 0..1, got {self.hesitation}")
 
 
 @dataclass(frozen=True)
@@ -161,6 +174,11 @@ class BowlExpert:
 
     def reset(self) -> None:
         self.rng = np.random.default_rng(self.seed)
+        self._hesitation_rng = np.random.default_rng([self.seed, 1])  # its own stream: the style stays the same
+        self._hesitate_at: np.ndarray | None = None  # where the current move stops partway, and for how long
+        self._hesitate_s = 0.0
+        self._resume: _Move | None = None
+        self.hesitations = 0
         self.style = self._style_given or ExpertStyle.sample(self.rng)
         self._script = self._plan()
         self._cmd = None
@@ -218,6 +236,12 @@ class BowlExpert:
             self._pause_until = self._now + self._cmd.seconds
         elif isinstance(self._cmd, _Observe):
             self._observe_after = self._now + self.config.settle_revs / self.config.wheel_rate_hz
+        elif isinstance(self._cmd, _Move) and self.config.hesitation > 0 and self._p is not None:
+            start, end = self._p.copy(), self._xyz(self._cmd.r, self._cmd.z)
+            rng = self._hesitation_rng
+            if np.linalg.norm(end - start) >= _HESITATION_MIN_MOVE and rng.random() < self.config.hesitation:
+                self._hesitate_at = start + float(rng.uniform(0.2, 0.8)) * (end - start)
+                self._hesitate_s = float(rng.uniform(*_HESITATION_S))
 
     def _advance(self, dt: float, t: float) -> None:
         budget = dt
@@ -230,7 +254,7 @@ class BowlExpert:
             c = self._cmd
             if isinstance(c, _Pause):
                 if t + 1e-9 >= self._pause_until:
-                    self._cmd = None
+                    self._cmd, self._resume = self._resume, None
                     continue
                 return
             if isinstance(c, _Observe):
@@ -239,12 +263,21 @@ class BowlExpert:
                     continue
                 return
             target = self._xyz(c.r, c.z)
+            if self._hesitate_at is not None:  # reach the hesitation point first, then stop there a moment
+                target = self._hesitate_at
             d = target - self._p
             n = float(np.linalg.norm(d))
             step = c.speed * budget
             if n <= step:
                 self._p = target
                 budget -= n / c.speed
+                if self._hesitate_at is not None:
+                    self._hesitate_at = None
+                    self.hesitations += 1
+                    self._pause_until = t + self._hesitate_s
+                    self._resume = c  # the move goes on after the stop
+                    self._cmd = _Pause(self._hesitate_s)
+                    return
                 self._cmd = None
                 if budget <= 1e-6:
                     return

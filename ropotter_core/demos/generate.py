@@ -31,11 +31,12 @@ class DemoSpec:
     mass_kg: float
     seed: int
     rim_clearance: float | None = None  # the expert's clearance over the rim (m); None: the task's default
+    hesitation: float = 0.0  # the expert's chance of stopping partway along a move (ExpertConfig.hesitation)
 
 
 def plan_demos(task: str, n: int, mass_kg: float, mass_jitter_kg: float = 0.0, seed: int = 0,
-               rim_clearance: float | None = None) -> list[DemoSpec]:
-    """The demos to make; ValueError on a bad task, count, mass or clearance."""
+               rim_clearance: float | None = None, hesitation: float = 0.0) -> list[DemoSpec]:
+    """The demos to make; ValueError on a bad task, count, mass, clearance or hesitation."""
     if task not in BOWL_GOALS:
         raise ValueError(f"task must be one of {sorted(BOWL_GOALS)}, got {task!r}")
     if not (isinstance(n, int) and n >= 1):
@@ -45,24 +46,26 @@ def plan_demos(task: str, n: int, mass_kg: float, mass_jitter_kg: float = 0.0, s
     lo, hi = mass_kg - mass_jitter_kg, mass_kg + mass_jitter_kg
     if lo < 0.1 or hi > 0.6:
         raise ValueError(f"clay mass range {lo * 1e3:.0f}..{hi * 1e3:.0f} g is outside 100..600 g")
-    ExpertConfig(task=task, mass_kg=mass_kg, clearance=rim_clearance)  # refuses a bad clearance before any work
+    # refuses a bad clearance or hesitation before any work
+    ExpertConfig(task=task, mass_kg=mass_kg, clearance=rim_clearance, hesitation=hesitation)
     out = []
     for i in range(n):
         rng = np.random.default_rng([seed + i, 7])
         m = float(mass_kg + rng.uniform(-mass_jitter_kg, mass_jitter_kg)) if mass_jitter_kg > 0 else float(mass_kg)
-        out.append(DemoSpec(i, task, round(m, 6), seed + i, rim_clearance))
+        out.append(DemoSpec(i, task, round(m, 6), seed + i, rim_clearance, hesitation))
     return out
 
 
 def run_demo(spec: DemoSpec, recorder: Recorder, kinematics: Any = None, max_seconds: float = 180.0) -> dict:
     """One expert bowl, recorded as one episode. Returns what happened (perceived and true, mm)."""
-    expert = BowlExpert(ExpertConfig(task=spec.task, mass_kg=spec.mass_kg, clearance=spec.rim_clearance), seed=spec.seed)
+    cfg = ExpertConfig(task=spec.task, mass_kg=spec.mass_kg, clearance=spec.rim_clearance, hesitation=spec.hesitation)
+    expert = BowlExpert(cfg, seed=spec.seed)
     session = Session(SessionConfig(task=spec.task, mass_kg=spec.mass_kg, seed=spec.seed),
                       input_source=expert, recorder=recorder, kinematics=kinematics)
     goal = BOWL_GOALS[spec.task]
     recorder.start(spec.task, spec.mass_kg, seed=spec.seed, operator="scripted-expert", source="expert", goal=goal,
                    extra={"style": asdict(expert.style), "demo_index": spec.index,
-                          "rim_clearance_m": expert.config.clearance})
+                          "rim_clearance_m": expert.config.clearance, "hesitation": expert.config.hesitation})
     t0 = time.perf_counter()
     session.run(until=lambda _: expert.done, max_seconds=max_seconds)
     wall = time.perf_counter() - t0
@@ -78,13 +81,13 @@ def run_demo(spec: DemoSpec, recorder: Recorder, kinematics: Any = None, max_sec
     info = recorder.stop(
         label="failure" if flags else "success", flags=tuple(flags), final_od_m=rep.final_od,
         final_height_m=rep.final_height, passes=rep.passes, phases=list(rep.phases), gt_final_od_m=gt_od,
-        gt_final_height_m=gt_h, wall_s=wall,
+        gt_final_height_m=gt_h, wall_s=wall, hesitations=expert.hesitations,
     )
     return {
         "index": spec.index, "seed": spec.seed, "mass_g": spec.mass_kg * 1e3, "episode": info.index,
         "od_mm": None if rep.final_od is None else rep.final_od * 1e3,
         "height_mm": None if rep.final_height is None else rep.final_height * 1e3,
-        "gt_od_mm": gt_od * 1e3, "gt_height_mm": gt_h * 1e3, "passes": rep.passes, "flags": list(info.flags),
+        "gt_od_mm": gt_od * 1e3, "gt_height_mm": gt_h * 1e3, "passes": rep.passes, "hesitations": expert.hesitations, "flags": list(info.flags),
         "label": info.label, "virtual_s": info.duration_s, "wall_s": wall, "ticks": info.n_ticks,
     }
 
@@ -120,9 +123,10 @@ def generate(
     seed: int = 0,
     progress: bool = True,
     rim_clearance: float | None = None,
+    hesitation: float = 0.0,
 ) -> dict:
     """Make ``n`` demos into a new store at ``out`` (refused if it exists, unless ``force``)."""
-    specs = plan_demos(task, n, mass_kg, mass_jitter_kg, seed, rim_clearance)
+    specs = plan_demos(task, n, mass_kg, mass_jitter_kg, seed, rim_clearance, hesitation)
     if not (isinstance(workers, int) and workers >= 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     out = Path(out)

@@ -26,7 +26,7 @@ import numpy as np
 
 from ropotter_core.eval.chamfer import bcd_mm
 from ropotter_core.eval.sweep import job_key, run_sweep
-from ropotter_core.policy.threads import ROLLOUT_THREADS
+from ropotter_core.policy.threads import ROLLOUT_THREADS, torch_threads
 
 METHODS: dict[str, str] = {"dp3": "DP3", "2d": "RoPotter-2D", "mesh": "RoPotter-Mesh"}
 TASKS: dict[str, tuple[float, float]] = {"wide": (0.100, 0.060), "tall": (0.070, 0.070)}
@@ -172,12 +172,8 @@ def rollout_job(job: dict) -> dict:
     """Sweep job: load the checkpoint, roll it out in the simulated cell, return the summary + final cloud."""
     import torch
 
-    threads_before = torch.get_num_threads()
-    torch.set_num_threads(ROLLOUT_THREADS)
-    try:
+    with torch_threads(ROLLOUT_THREADS):
         return {**_rollout(job), "torch_threads": torch.get_num_threads()}
-    finally:
-        torch.set_num_threads(threads_before)
 
 
 def _rollout(job: dict) -> dict:

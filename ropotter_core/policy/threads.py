@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 # torch threads per closed-loop rollout. The loop amplifies float rounding: the same rollout job on 1 and
 # on 2 threads ended 69.9 x 68.5 mm (finished) and 78.9 x 66.5 mm (max time) (session 5, RoPotter-2D
@@ -26,3 +28,16 @@ def prefer_passive_openmp() -> str:
     if "torch" not in sys.modules and busy:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     return os.environ.get("OMP_WAIT_POLICY", "default")
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block on ``n`` torch threads, then restore the caller's count."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
