@@ -83,6 +83,33 @@ def test_report_with_a_missing_checkpoint_and_resume(setup, tmp_path, capsys):
     assert s2["cells"]["dp3_wide_300g"]["bcd_median_mm"] == s["cells"]["dp3_wide_300g"]["bcd_median_mm"]
 
 
+def test_resume_knows_a_checkpoint_by_its_content_not_its_mtime(setup, tmp_path, capsys):
+    """A clone or a copy gives the same weights a new mtime: their rollouts are still reused. Weights
+    retrained in place are another job: refused, not silently mixed into the table."""
+    import os
+    import shutil
+
+    import torch
+
+    ck = tmp_path / "ckpts"
+    shutil.copytree(setup["ckpts"], ck)
+    out = tmp_path / "rep"
+    argv = ["eval", "policies", "--checkpoints", str(ck), "--demos", f"wide={setup['store']}", "--out", str(out),
+            *ARGS, "--methods", "dp3"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    f = ck / "dp3_wide" / "policy.pt"
+    os.utime(f, (1e9, 1e9))
+    assert main([*argv, "--resume"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["sweep"]["reused"] == 1
+    d = torch.load(f, map_location="cpu", weights_only=False)
+    w = next(iter(d["weights"].values()))
+    w += 0.01  # as if trained further
+    torch.save(d, f)
+    assert main([*argv, "--resume"]) == 2
+    assert "different job" in capsys.readouterr().err
+
+
 def test_other_task_demos_and_no_clip_weights_still_make_the_report(setup, tmp_path, capsys, monkeypatch):
     monkeypatch.delenv("ROPOTTER_CLIP_WEIGHTS", raising=False)
     out = tmp_path / "rep"

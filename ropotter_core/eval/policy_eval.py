@@ -91,8 +91,20 @@ def check_checkpoint(path: str | None, method: str) -> tuple[dict | None, str | 
         "train_command": train_command(p, ck["encoder"], ck.get("dataset_path"), tc, pc),
         "path": str(p), "encoder": ck["encoder"], "dataset_path": ck.get("dataset_path"),
         "dataset_hash": ck.get("dataset_hash"), "step": ck.get("step"), "task": tc.get("task"),
-        "mtime": p.stat().st_mtime,
+        "sha256": _file_sha256(p),
     }, None
+
+
+def _file_sha256(p: Path) -> str:
+    """A checkpoint's identity in a sweep's jobs: its content, not its mtime (a clone or a copy changes the
+    mtime, and --resume would refuse rollouts of the very same weights; a retrained file changes the hash)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def train_command(path: Path, encoder: str, data: str | None, tc: dict, pc: dict) -> str:
@@ -220,7 +232,7 @@ def plan_jobs(cfg: PolicyEvalConfig, usable: dict[tuple[str, str], dict],
                     "key": job_key(method, task, f"{round(m * 1e3)}g", f"s{seed}"),
                     "method": method, "task": task, "mass_kg": float(m), "seed": seed,
                     "seconds": float(seconds.get(task, cfg.seconds or 60.0)), "latency_ms": cfg.latency_ms,
-                    "checkpoint": ck["path"], "checkpoint_mtime": ck["mtime"],
+                    "checkpoint": ck["path"], "checkpoint_sha256": ck["sha256"],
                 })
     return jobs
 
