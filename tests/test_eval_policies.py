@@ -59,7 +59,7 @@ def test_report_with_a_missing_checkpoint_and_resume(setup, tmp_path, capsys):
         assert all(np.isfinite(c["bcd_values_mm"])) and c["bcd_mm"]["median"] > 0
         assert -1.0 <= c["clip"]["median"] <= 1.0
         r = c["rollouts"][0]
-        assert r["od_mm"] > 0 and r["height_mm"] > 0 and set(r["failures"]) <= {"collapse", "stuck", "safety_stop"}
+        assert r["od_mm"] > 0 and r["height_mm"] > 0 and set(r["failures"]) <= {"collapse", "stuck", "stalled", "safety_stop"}
     assert res["policies"]["reference"]["wide"]["n_demos"] == 3
     assert len(res["policies"]["reference"]["wide"]["bcd_values_mm"]) == 3  # the 3 distinct pairs
     assert res["commands"][-1].startswith("ropotter eval policies --checkpoints") and "--resume" not in res["commands"][-1]
@@ -163,6 +163,17 @@ def test_failures_are_classified_from_the_rollout():
     assert classify_failures(base | {"chunks": 0}) == ["stuck"]
     assert classify_failures(base | {"outer_diameter_mm": 70.5, "height_mm": 44.5}) == ["stuck"]
     assert classify_failures(base | {"safety_notes": {"e-stop latched: operator e-stop": 4}}) == ["safety_stop"]
+    # on the maximum time: stalled when the last 5 s made no pass (a finger creeping 8 mm mid-wall)...
+    t = np.arange(0.0, 30.0, 0.2)
+    z_pass = 0.04 + 0.02 * np.sin(t)  # passes: 40 mm up and down the wall
+    z_creep = np.where(t < 20, z_pass, 0.05 + 0.004 * np.sin(3 * t))
+    trace = lambda z: np.column_stack([t, 0.045 + 0 * t, 0 * t, z])  # noqa: E731
+    timed_out = base | {"ended_by": "max_seconds"}
+    assert classify_failures(timed_out | {"trace": trace(z_creep)}) == ["stalled"]
+    # ... not while it still works the wall, nor when the policy finished, nor without a trace
+    assert classify_failures(timed_out | {"trace": trace(z_pass)}) == []
+    assert classify_failures(base | {"ended_by": "policy_finished", "trace": trace(z_creep)}) == []
+    assert classify_failures(timed_out) == []
 
 
 @pytest.mark.slow

@@ -9,8 +9,9 @@ Per cell (method, task, mass):
 * final outer diameter and height (the simulator's true clay) against the goal, and whether the bowl is
   within ``tol_mm`` (5 mm) of both;
 * failures counted, never dropped: ``collapse`` (the clay's wall failed), ``stuck`` (no chunk was
-  planned, or the lump left the rollout essentially as it came), ``safety_stop`` (an e-stop latched or
-  the safety layer refused commands). A failed rollout still contributes its final bowl to the BCD.
+  planned, or the lump left the rollout essentially as it came), ``stalled`` (it ran to the maximum time
+  and its last seconds made no pass: see ``STALL_SPAN_MM``), ``safety_stop`` (an e-stop latched or the
+  safety layer refused commands). A failed rollout still contributes its final bowl to the BCD.
 
 Rollouts are ``policy.rollout.run_rollout`` (the same closed loop as ``ropotter rollout``), one job per
 rollout through ``eval.sweep`` (parallel, resumable). Missing checkpoints, demonstrations of another
@@ -30,8 +31,14 @@ from ropotter_core.policy.threads import ROLLOUT_THREADS, torch_threads
 
 METHODS: dict[str, str] = {"dp3": "DP3", "2d": "RoPotter-2D", "mesh": "RoPotter-Mesh"}
 TASKS: dict[str, tuple[float, float]] = {"wide": (0.100, 0.060), "tall": (0.070, 0.070)}
-FAILURES = ("collapse", "stuck", "safety_stop")
+FAILURES = ("collapse", "stuck", "stalled", "safety_stop")
 STUCK_MM = 2.0  # a final bowl within this of the initial lump in OD and height was never shaped
+# A rollout on the maximum time whose commanded finger spanned less than STALL_SPAN_MM in height over its
+# last STALL_WINDOW_S made no pass then: every pass of the experts moves 30 mm or more up or down a wall.
+# Measured on the session-5 rollouts that ran to the maximum time: the creeping ones (DP3 tall mid-pass,
+# RoPotter-2D wide under the rim) spanned 4-14 mm in their last 5 s, the ones still working 17-40 mm.
+STALL_SPAN_MM = 15.0
+STALL_WINDOW_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -174,10 +181,21 @@ def classify_failures(res: dict) -> list[str]:
     )
     if res.get("chunks", 0) == 0 or unchanged:
         out.append("stuck")
+    elif res.get("ended_by") == "max_seconds" and _last_height_span_mm(res.get("trace")) < STALL_SPAN_MM:
+        out.append("stalled")
     notes = res.get("safety_notes") or {}
     if res.get("estopped") or any(k.startswith(("e-stop", "refused")) for k in notes):
         out.append("safety_stop")
     return out
+
+
+def _last_height_span_mm(trace) -> float:
+    """How far the commanded finger ranged in height over the trace's last STALL_WINDOW_S (inf: no trace)."""
+    if trace is None or len(trace) < 2:
+        return float("inf")
+    tr = np.asarray(trace, float)
+    z = tr[tr[:, 0] >= tr[-1, 0] - STALL_WINDOW_S, 3]
+    return float((z.max() - z.min()) * 1e3)
 
 
 def rollout_job(job: dict) -> dict:
@@ -377,6 +395,8 @@ def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
             if cfg.latency_ms is not None else "chunks delivered after their measured inference time",
             "safety_stop": "from the safety layer's notes (e-stop latched / refused)",
             "stuck": f"no chunk planned, or final OD and height within {STUCK_MM} mm of the initial lump",
+            "stalled": f"ran to the maximum time, and the commanded finger ranged less than {STALL_SPAN_MM:.0f} mm in "
+            f"height over its last {STALL_WINDOW_S:.0f} s (no pass: it creeps or hovers)",
         },
     }
 

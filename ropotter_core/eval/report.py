@@ -131,7 +131,7 @@ def feature_picture(res: dict, path: Path) -> Path | None:
 
 def policy_table_md(res: dict) -> str:
     rows = ["| Method | Task | Clay [g] | n | CLIP sim. ↑ | BCD median [mm] ↓ (IQR) | OD [mm] (goal) | Height [mm] (goal) "
-            "| within 5 mm | collapse / stuck / safety stop | ended: finished / max time / e-stop |",
+            "| within 5 mm | collapse / stuck / stalled / safety stop | ended: finished / max time / e-stop |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for t, ref in res["reference"].items():
         b = ref["bcd_mm"]
@@ -150,7 +150,7 @@ def policy_table_md(res: dict) -> str:
             f"| {c['label']} | {c['task']} | {c['mass_g']} | {c['n']} | {_fmt(c['clip']['median'], 3)} "
             f"| {_fmt(b['median'])} ({_fmt(b['q1'])}–{_fmt(b['q3'])}) | {_fmt(c['od_mm']['median'], 1)} ({od:.0f}) "
             f"| {_fmt(c['height_mm']['median'], 1)} ({h:.0f}) | {c['within_tol']}/{c['n']} "
-            f"| {'n/a' if f['collapse'] is None else f['collapse']} / {f['stuck']} / {f['safety_stop']} "
+            f"| {'n/a' if f['collapse'] is None else f['collapse']} / {f['stuck']} / {f['stalled']} / {f['safety_stop']} "
             f"| {_ended(c)} |"
         )
     return "\n".join(rows)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ropotter_core.eval.policy_eval import METHODS, TASKS, PolicyEvalConfig, evaluate
+from ropotter_core.eval.policy_eval import FAILURES, METHODS, TASKS, PolicyEvalConfig, evaluate
 
 
 def checkpoints_from_dir(folder: str | Path | None, methods, tasks) -> dict[tuple[str, str], str]:
@@ -112,9 +112,10 @@ def findings(res: dict) -> list[str]:
                            f"(height {sh:+.1f} mm and OD {so:+.1f} mm per +100 g: a policy that adapts to the lump keeps "
                            "these near 0).")
     nf = {k: sum(c["failures"][k] or 0 for c in cells) if all(c["failures"][k] is not None for c in cells) else "n/a"
-          for k in ("collapse", "stuck", "safety_stop")}
+          for k in FAILURES}
     n = sum(c["n"] for c in cells)
-    out.append(f"Failures over {n} rollouts: {nf['collapse']} collapse, {nf['stuck']} stuck, {nf['safety_stop']} safety stop.")
+    out.append(f"Failures over {n} rollouts: {nf['collapse']} collapse, {nf['stuck']} stuck, {nf['stalled']} stalled, "
+               f"{nf['safety_stop']} safety stop.")
     ob = [c for c in cells if any((r.get("over_budget") or 0) > 0 for r in c["rollouts"])]
     if ob:
         tot = sum(r.get("over_budget") or 0 for c in ob for r in c["rollouts"])
