@@ -325,3 +325,22 @@ def test_state_geometry_is_consistent():
     assert np.abs(cs[:, 0]).max() == pytest.approx(s.outer_diameter / 2, abs=1e-3)
     inside = s.inside(np.array([[0.0, 0.0, 0.004], [0.0, 0.0, 0.03], [0.03, 0.0, 0.03], [0.2, 0, 0.01]]))
     assert inside.tolist() == [True, False, True, False]
+
+
+@pytest.mark.xfail(strict=True, reason="known fault (session 6, issue 8 notes): one finger step turns the wall "
+                   "into a solid column; strict, so a fix shows up as XPASS and this mark must go")
+def test_a_finger_step_into_the_floor_corner_leaves_the_wall_standing():
+    """Captured from `ropotter eval policies` DP3 wide, 350 g, seed 0, at 10.88 s (tests/data/clay_wall_jump.npz:
+    the clay arrays just before one control tick and that tick's finger poses). The finger goes 3 mm down the
+    inside of a 96 x 60 mm bowl at r 30 mm, its tip reaching the floor corner. The model turns the whole wall
+    (rings r 37.7-48 mm) into a solid column of r 22.7 mm, 72 x 78 mm, volume kept and no collapse flagged;
+    DP3 wide at 350 g ends 7 of 10 rollouts as such columns."""
+    from pathlib import Path
+
+    d = np.load(Path(__file__).parent / "data" / "clay_wall_jump.npz")
+    m = ClayModel(ClayConfig(mass_kg=float(d["mass_kg"])))
+    m.lo[:], m.hi[:] = d["lo"], d["hi"]
+    od0, v0 = m.state().outer_diameter, m.volume()
+    m.step(FingerGeometry(), Pose(d["pos_from"], d["quat_from"]), Pose(d["pos_to"], d["quat_to"]))
+    assert m.volume() == pytest.approx(v0, rel=1e-9)
+    assert m.collapsed or m.state().outer_diameter > od0 - 0.002  # a 3 mm step cannot pull the wall 12 mm in
