@@ -67,7 +67,7 @@ class _Grab:
     def act(self, obs, pose: Pose, t: float):
         chunk = self.policy.act(obs, pose, t)
         if self.inputs is None and t >= self.at_s:
-            self.inputs, self.pose, self.t = self.policy._tensors(), pose, float(t)
+            self.inputs, self.pose, self.t = self.policy.network_inputs(), pose, float(t)
         return chunk
 
 

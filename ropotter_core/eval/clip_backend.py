@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ropotter_core.eval.digest import update_from_file
+
 ENV_WEIGHTS = "ROPOTTER_CLIP_WEIGHTS"
 ENV_TORCHVISION_SITE = "ROPOTTER_TORCHVISION_SITE"
 DEFAULT_MODEL = "ViT-B-32"
@@ -126,9 +128,7 @@ def _digest(path: Path) -> str:
     h = hashlib.sha256()
     for f in files:
         h.update(f.name.encode())
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+        update_from_file(h, f)
     return h.hexdigest()[:16]
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ropotter_core.eval.chamfer import bcd_mm
+from ropotter_core.eval.digest import file_sha256
 from ropotter_core.eval.sweep import job_key, run_sweep
 from ropotter_core.policy.threads import ROLLOUT_THREADS, torch_threads
 
@@ -98,20 +99,8 @@ def check_checkpoint(path: str | None, method: str) -> tuple[dict | None, str | 
         "train_command": train_command(p, ck["encoder"], ck.get("dataset_path"), tc, pc),
         "path": str(p), "encoder": ck["encoder"], "dataset_path": ck.get("dataset_path"),
         "dataset_hash": ck.get("dataset_hash"), "step": ck.get("step"), "task": tc.get("task"),
-        "sha256": _file_sha256(p),
+        "sha256": file_sha256(p),  # identity by content: a clone or copy keeps --resume working
     }, None
-
-
-def _file_sha256(p: Path) -> str:
-    """A checkpoint's identity in a sweep's jobs: its content, not its mtime (a clone or a copy changes the
-    mtime, and --resume would refuse rollouts of the very same weights; a retrained file changes the hash)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(p, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def train_command(path: Path, encoder: str, data: str | None, tc: dict, pc: dict) -> str:

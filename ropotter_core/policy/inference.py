@@ -110,7 +110,8 @@ class DiffusionPolicy:
         else:
             self._history.append((obs.t, pts, mask, state))
 
-    def _tensors(self):
+    def network_inputs(self) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """The normalised (points, mask, state) tensors the next chunk is sampled from (the history)."""
         hist = list(self._history)
         hist = [hist[0]] * (self.cfg.n_obs_steps - len(hist)) + hist
         nz = self.core.normalizers
@@ -136,7 +137,7 @@ class DiffusionPolicy:
         except ValueError:
             self._history = deque(snapshot, maxlen=self.cfg.n_obs_steps)  # bad input changes nothing
             raise
-        points, mask, state = self._tensors()
+        points, mask, state = self.network_inputs()
         normed = self.core.sample(points, mask, state, generator=self._generator)
         actions = self.core.normalizers.action.unnormalize(normed[0].double().cpu().numpy())
         actions = actions[: self.cfg.n_action_steps]
