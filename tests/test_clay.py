@@ -327,20 +327,44 @@ def test_state_geometry_is_consistent():
     assert inside.tolist() == [True, False, True, False]
 
 
-@pytest.mark.xfail(strict=True, reason="known fault (session 6, issue 8 notes): one finger step turns the wall "
-                   "into a solid column; strict, so a fix shows up as XPASS and this mark must go")
 def test_a_finger_step_into_the_floor_corner_leaves_the_wall_standing():
     """Captured from `ropotter eval policies` DP3 wide, 350 g, seed 0, at 10.88 s (tests/data/clay_wall_jump.npz:
     the clay arrays just before one control tick and that tick's finger poses). The finger goes 3 mm down the
-    inside of a 96 x 60 mm bowl at r 30 mm, its tip reaching the floor corner. The model turns the whole wall
-    (rings r 37.7-48 mm) into a solid column of r 22.7 mm, 72 x 78 mm, volume kept and no collapse flagged;
-    DP3 wide at 350 g ends 7 of 10 rollouts as such columns."""
+    inside of a 96 x 60 mm bowl at r 30 mm, its tip splitting the sloped corner between floor and wall. The model
+    used to keep the corner's inner pieces, leave the wall (rings r 37.7-48 mm) resting on nothing and re-centre
+    it on the floor: a solid column of r 22.7 mm, 72 x 78 mm, no collapse flagged (DP3 wide at 350 g ended 7 of
+    10 rollouts so). Now the split keeps the pieces the wall stands on and the wall stays a wall."""
     from pathlib import Path
 
     d = np.load(Path(__file__).parent / "data" / "clay_wall_jump.npz")
     m = ClayModel(ClayConfig(mass_kg=float(d["mass_kg"])))
     m.lo[:], m.hi[:] = d["lo"], d["hi"]
-    od0, v0 = m.state().outer_diameter, m.volume()
+    before, v0 = m.state(), m.volume()
     m.step(FingerGeometry(), Pose(d["pos_from"], d["quat_from"]), Pose(d["pos_to"], d["quat_to"]))
+    after = m.state()
     assert m.volume() == pytest.approx(v0, rel=1e-9)
-    assert m.collapsed or m.state().outer_diameter > od0 - 0.002  # a 3 mm step cannot pull the wall 12 mm in
+    assert not after.collapsed
+    assert after.outer_diameter == pytest.approx(before.outer_diameter, abs=0.002)
+    assert abs(after.height - before.height) < 0.005  # the corner's clay rises the wall a little
+    wall = slice(60, 115)  # z 30-57 mm: still rings, about as thick as before
+    assert np.all(after.profile[wall, 0] > 0.03)
+    # the finger's shaft (r 30 +- 7.5 mm) pushes the inner face out to 37.5 mm; the outer face stays put
+    np.testing.assert_allclose(after.profile[wall, 0], np.maximum(before.profile[wall, 0], 0.0375), atol=5e-4)
+    np.testing.assert_allclose(after.profile[wall, 1], before.profile[wall, 1], atol=0.001)
+
+
+def test_a_finger_cutting_through_the_foot_of_a_wall_collapses_it():
+    """A wall whose base the finger cuts right through rests on nothing: it fails there (``collapsed``), it is
+    not moved onto the floor as a whole."""
+    m = ClayModel(ClayConfig(mass_kg=0.3), 0.15)
+    press_centre(m, open_r=0.02)
+    s = m.state()
+    k = int(0.014 / s.dz)
+    r_in, r_out = s.profile[k]
+    assert r_in > 0 and s.height > 0.03
+    z = (k + 0.5) * s.dz
+    ring = 0.5 * (r_in + r_out)
+    # the finger lying flat (pointing out along +x) through the wall at the height of slice k, moving out
+    flat = Rotation.from_euler("y", 90, degrees=True)
+    run_path(m, [Pose.from_rotation(np.array([x, 0.0, z]), flat) for x in np.linspace(r_in - 0.012, ring, 30)])
+    assert m.collapsed

@@ -31,8 +31,9 @@ refined around the best sample with a parabola: good to ~15 um, covered by ``cut
 Where the displaced clay goes
 -----------------------------
 Clay of slice k overlapping [a_k, b_k] is removed: Delta s = |[s_in, s_out] cap [a^2, b^2]|. The
-piece outside the finger (the far side, or the larger piece when the finger cuts a groove; the
-smaller piece is carried along with the push) receives it. A fraction phi goes up the wall, the rest
+piece outside the finger (the far side; when the finger cuts a groove, the piece that keeps the clay
+one body from below the groove to above it, else the larger; the other is carried along with the
+push) receives it. A fraction phi goes up the wall, the rest
 shifts the piece's far face along the push (outward: s_out += (1 - phi) Delta s; inward: s_in -= ...):
 
     phi(t) = phi_max * t_ref / (t_ref + t),     t = r_out - r_in of the receiving piece,
@@ -40,12 +41,14 @@ shifts the piece's far face along the push (outward: s_out += (1 - phi) Delta s;
 so a thick lump spreads sideways (the opening's diameter grows with the clay available, as the paper
 observes) while a thin wall rises when squeezed. The upward part flows to the top T of the connected
 wall column (slices whose rings overlap) and is laid on it: first widening slice T to the width of
-the ring below it, then new rings of that width in slices T+1, T+2, ..., never inside the finger
-(if the finger covers the top, the clay goes sideways at the top instead). Caps: s_in >= 0 and
+the ring below it, then new rings of that width in slices T+1, T+2, ..., never inside the finger,
+on the side of the finger that rests on the ring below (if the finger covers the top, the clay goes
+sideways at the top instead). Caps: s_in >= 0 and
 s_out <= R_wheel^2; what a cap refuses flows up. Every transfer moves s-length between slices of
 equal dz, so V is conserved to rounding.
 
-A slice the finger sweeps completely is pushed along as a ring just past the finger. Clay pinched
+A slice the finger sweeps completely is pushed along as a ring just past the finger (inward when the
+finger moves in, or moves up or down with the ring on its inner half). Clay pinched
 with nowhere to rise (the finger over the top) bulges out on outer faces the finger is not against.
 
 Gravity and failure
@@ -54,7 +57,7 @@ Empty slices under clay are squeezed out (clay above falls onto what is below; n
 below z = 0 and slice 0 always rests on the wheel). A ring pushed off the ring under it sheds clay
 from its base into the corner (the floor spreads under a wall pushed outward). A wall fails (slumps) where its thickness t_k is
 below (height of wall above it) / lambda or below t_min, or where a ring no longer overlaps the ring
-under it: everything above the failing slice folds down onto it as a thick roll (a ring 3x wider
+under it (a piece under ``LOOSE_PIECE`` tall drops back onto it instead): everything above the failing slice folds down onto it as a thick roll (a ring 3x wider
 centred on it) and ``collapsed`` becomes True.
 """
 
@@ -67,6 +70,7 @@ import numpy as np
 from ropotter_core.types import FingerGeometry, Pose
 
 SHAPES = ("cylinder", "frustum")
+LOOSE_PIECE = 0.02  # m: the tallest piece off its wall that drops back instead of failing
 
 
 @dataclass(frozen=True)
@@ -602,7 +606,7 @@ class ClayModel:
         fb[k0:k1] = np.where(touched, (b + m) ** 2, -np.inf)
         self._fa, self._fb, self._k0, self._k1, self._k_top = fa, fb, k0, k1, k_top
         dr = np.hypot(*b0[:2]) - np.hypot(*a0[:2])
-        self._push_dir = -1.0 if dr < -1e-4 else 1.0
+        self._push_dir = -1.0 if dr < -1e-4 else (1.0 if dr > 1e-4 else 0.0)  # 0: an up/down move
         changed = False
         for _ in range(4):
             if not self._carve(k0, k1):
@@ -661,7 +665,7 @@ class ClayModel:
         lo_c, h, a, bb, o = lo[idx], hi[idx], A[idx], B[idx], ov[idx]
         left = np.maximum(np.minimum(h, a) - lo_c, 0.0)
         right = np.maximum(h - np.maximum(lo_c, bb), 0.0)
-        keep_right = (right > 0) & (right >= left)
+        keep_right = (right > 0) & self._keep_right_of_splits(idx + k0, lo_c, h, a, bb, left, right)
         keep_left = (left > 0) & ~keep_right
         orphan = ~keep_right & ~keep_left
         recv = o + np.where(keep_right, left, np.where(keep_left, right, 0.0))
@@ -681,7 +685,10 @@ class ClayModel:
             # a slice the finger swept completely is pushed along as a ring just past the finger
             L = h - lo_c
             out_ok = bb + L <= S_wheel
-            in_ok = (a >= L) & (self._push_dir < 0)
+            # inward when the finger moves in, or, moving up or down, when the ring lies on the finger's
+            # inner half (a finger going up the outside of a thin rim pushes it in, not out past itself)
+            inward = (self._push_dir < 0) | ((self._push_dir == 0) & (lo_c + h < a + bb))
+            in_ok = (a >= L) & inward
             put_in = orphan & in_ok
             put_out = orphan & out_ok & ~put_in
             new_lo = np.where(put_out, bb, np.where(put_in, a - L, new_lo))
@@ -700,6 +707,66 @@ class ClayModel:
             src = self._compact(src, orphan)
         self._deposit_up(src, up)
         return True
+
+    def _keep_right_of_splits(
+        self, k: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: np.ndarray, b: np.ndarray, left: np.ndarray,
+        right: np.ndarray,
+    ) -> np.ndarray:
+        """Which piece each cut slice keeps when the finger splits it in two (a slice holds one ring).
+
+        The choice over the run of split slices that keeps the clay one connected body from the slice
+        under the run to the slice over it, losing the least clay: a finger pushed into the corner
+        between floor and wall moves the corner's fillet into the wall instead of cutting the wall off
+        its base, and a finger going up the outside through a flared rim keeps the rim on its wall.
+        Without a split: the larger piece (``right >= left``).
+        """
+        keep = right >= left
+        split = np.flatnonzero((left > 0) & (right > 0))
+        if len(split) == 0:
+            return keep
+        pos = {int(kk): i for i, kk in enumerate(k)}
+        k_lo, k_hi = max(int(k[split[0]]) - 1, 0), min(int(k[split[-1]]) + 1, self.n_slices - 1)
+        # candidates per slice: (s_lo, s_hi, clay lost, keeps right?); None = empty (no constraint)
+        nodes: list[list[tuple[float, float, float, bool] | None]] = []
+        for kk in range(k_lo, k_hi + 1):
+            i = pos.get(kk)
+            if i is None:
+                full = self.hi[kk] > self.lo[kk]
+                nodes.append([(float(self.lo[kk]), float(self.hi[kk]), 0.0, True) if full else None])
+            elif left[i] > 0 and right[i] > 0:
+                nodes.append([(lo[i], min(hi[i], a[i]), float(right[i]), False),
+                              (max(lo[i], b[i]), hi[i], float(left[i]), True)])
+            elif left[i] > 0:
+                nodes.append([(lo[i], min(hi[i], a[i]), 0.0, False)])
+            elif right[i] > 0:
+                nodes.append([(max(lo[i], b[i]), hi[i], 0.0, True)])
+            else:
+                nodes.append([None])  # swept completely: pushed aside, no constraint here
+
+        def gap(x, y) -> float:  # a ring not resting on the one below: worse than losing any clay
+            if x is None or y is None:
+                return 0.0
+            return 0.0 if min(x[1], y[1]) > max(x[0], y[0]) else 1.0
+
+        cost = [0.0 if c is None else c[2] for c in nodes[0]]
+        back: list[list[int]] = []
+        for prev, cur in zip(nodes[:-1], nodes[1:], strict=True):
+            step_cost, step_back = [], []
+            for c in cur:
+                tot = [cost[j] + gap(p_, c) for j, p_ in enumerate(prev)]
+                j = int(np.argmin(tot))
+                step_cost.append(tot[j] + (0.0 if c is None else c[2]))
+                step_back.append(j)
+            cost, back = step_cost, back + [step_back]
+        j = int(np.argmin(cost))
+        for node_i in range(len(nodes) - 1, -1, -1):
+            c = nodes[node_i][j]
+            i = pos.get(k_lo + node_i)
+            if i is not None and c is not None and left[i] > 0 and right[i] > 0:
+                keep[i] = c[3]
+            if node_i:
+                j = back[node_i - 1][j]
+        return keep
 
     def _compact(self, src: np.ndarray, orphan: np.ndarray) -> np.ndarray:
         """Squeeze out empty slices under clay (the clay above falls). Returns sources remapped."""
@@ -767,7 +834,15 @@ class ClayModel:
             g0, g1, side = r0, r1, 0
             if np.isfinite(fa[j]) and fb[j] > fa[j]:
                 inner, outer = (r0, min(r1, fa[j])), (max(r0, fb[j]), r1)
-                if outer[1] - outer[0] >= inner[1] - inner[0]:
+                # the side that rests on the ring below (never over the finger to its far side), else the
+                # wider one
+                on_in = inner[1] > inner[0] and min(inner[1], hi[j - 1]) > max(inner[0], lo[j - 1])
+                on_out = outer[1] > outer[0] and min(outer[1], hi[j - 1]) > max(outer[0], lo[j - 1])
+                if on_in != on_out:
+                    take_outer = on_out
+                else:
+                    take_outer = outer[1] - outer[0] >= inner[1] - inner[0]
+                if take_outer:
                     (g0, g1), side = outer, +1
                 else:
                     (g0, g1), side = inner, -1
@@ -863,15 +938,19 @@ class ClayModel:
         thin = (lo > 0) & (above > 0.005) & ((t * c.slump_slenderness < above) | (t < c.slump_min_thickness))
         # the ring above slice k does not overlap it: an overhang with nothing under it
         unsupported = np.concatenate([tops[:-1] == np.arange(n - 1), [False]])
-        # a short loose piece at the top (under 5 mm) just drops back onto the ring below it
-        loose = np.flatnonzero(unsupported & (above < 0.005) | unsupported & (tops - np.arange(n) < 10))
+        # a loose piece under LOOSE_PIECE tall (a rim or flare the finger lifted off its wall) drops back
+        # onto the ring below it, moved sideways as a whole (one shift in s = r^2 keeps every ring's
+        # volume); a taller one is a wall cut off its base and fails there (re-centring each ring of a
+        # whole wall on a floor disc used to turn the wall into a solid column)
+        piece = np.concatenate([tops[1:], [n - 1]]) - np.arange(n)  # slices in the piece above k
+        loose = np.flatnonzero(unsupported & (piece * self.dz < LOOSE_PIECE))
         if len(loose):
             for k in loose:
-                mid = 0.5 * (lo[k] + hi[k])
-                for j in range(k + 1, int(tops[k + 1]) + 1):
-                    L = hi[j] - lo[j]
-                    lo[j] = max(mid - L / 2, 0.0)
-                    hi[j] = lo[j] + L
+                j1 = int(tops[k + 1]) + 1
+                shift = 0.5 * (lo[k] + hi[k]) - 0.5 * (lo[k + 1] + hi[k + 1])
+                shift = max(shift, -float(lo[k + 1 : j1].min()))  # not through the axis
+                lo[k + 1 : j1] += shift
+                hi[k + 1 : j1] += shift
             tops = self._column_tops(n)
             unsupported = np.concatenate([tops[:-1] == np.arange(n - 1), [False]])
         fail = np.flatnonzero(thin | unsupported)
