@@ -663,14 +663,15 @@ class ClayModel:
         S_wheel = self.wheel_radius**2
         idx = np.flatnonzero(cut)
         lo_c, h, a, bb, o = lo[idx], hi[idx], A[idx], B[idx], ov[idx]
-        left = np.maximum(np.minimum(h, a) - lo_c, 0.0)
-        right = np.maximum(h - np.maximum(lo_c, bb), 0.0)
-        keep_right = (right > 0) & self._keep_right_of_splits(idx + k0, lo_c, h, a, bb, left, right)
+        pieces = ((lo_c, np.minimum(h, a)), (np.maximum(lo_c, bb), h))  # the clay inside / outside the finger
+        left = np.maximum(pieces[0][1] - pieces[0][0], 0.0)
+        right = np.maximum(pieces[1][1] - pieces[1][0], 0.0)
+        keep_right = (right > 0) & self._keep_right_of_splits(idx + k0, pieces, left, right)
         keep_left = (left > 0) & ~keep_right
         orphan = ~keep_right & ~keep_left
         recv = o + np.where(keep_right, left, np.where(keep_left, right, 0.0))
-        new_lo = np.where(keep_right, np.maximum(lo_c, bb), lo_c)
-        new_hi = np.where(keep_left, np.minimum(h, a), h)
+        new_lo = np.where(keep_right, pieces[1][0], lo_c)
+        new_hi = np.where(keep_left, pieces[0][1], h)
         t = np.sqrt(new_hi) - np.sqrt(new_lo)
         phi = c.lift_max * c.lift_thickness / (c.lift_thickness + t)
         lateral = (1.0 - phi) * recv
@@ -709,37 +710,42 @@ class ClayModel:
         return True
 
     def _keep_right_of_splits(
-        self, k: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: np.ndarray, b: np.ndarray, left: np.ndarray,
-        right: np.ndarray,
+        self, k: np.ndarray, pieces: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+        left: np.ndarray, right: np.ndarray,
     ) -> np.ndarray:
         """Which piece each cut slice keeps when the finger splits it in two (a slice holds one ring).
 
-        The choice over the run of split slices that keeps the clay one connected body from the slice
-        under the run to the slice over it, losing the least clay: a finger pushed into the corner
-        between floor and wall moves the corner's fillet into the wall instead of cutting the wall off
-        its base, and a finger going up the outside through a flared rim keeps the rim on its wall.
-        Without a split: the larger piece (``right >= left``).
+        ``pieces``: the (s_lo, s_hi) of the clay inside and outside the finger in each cut slice ``k``;
+        ``left``, ``right``: their s-lengths. The choice over the run of split slices that keeps the clay
+        one connected body from the slice under the run to the slice over it, losing the least clay: a
+        finger pushed into the corner between floor and wall moves the corner's fillet into the wall
+        instead of cutting the wall off its base, and a finger going up the outside through a flared rim
+        keeps the rim on its wall. Without a split: the larger piece (``right >= left``).
         """
         keep = right >= left
         split = np.flatnonzero((left > 0) & (right > 0))
         if len(split) == 0:
             return keep
+        (in_lo, in_hi), (out_lo, out_hi) = pieces
         pos = {int(kk): i for i, kk in enumerate(k)}
         k_lo, k_hi = max(int(k[split[0]]) - 1, 0), min(int(k[split[-1]]) + 1, self.n_slices - 1)
         # candidates per slice: (s_lo, s_hi, clay lost, keeps right?); None = empty (no constraint)
         nodes: list[list[tuple[float, float, float, bool] | None]] = []
         for kk in range(k_lo, k_hi + 1):
             i = pos.get(kk)
-            if i is None:
+            if i is None:  # not cut: its ring as it is
                 full = self.hi[kk] > self.lo[kk]
                 nodes.append([(float(self.lo[kk]), float(self.hi[kk]), 0.0, True) if full else None])
-            elif left[i] > 0 and right[i] > 0:
-                nodes.append([(lo[i], min(hi[i], a[i]), float(right[i]), False),
-                              (max(lo[i], b[i]), hi[i], float(left[i]), True)])
+                continue
+            # keeping one piece loses the other (0 where there is none)
+            inner = (float(in_lo[i]), float(in_hi[i]), float(right[i]), False)
+            outer = (float(out_lo[i]), float(out_hi[i]), float(left[i]), True)
+            if left[i] > 0 and right[i] > 0:
+                nodes.append([inner, outer])
             elif left[i] > 0:
-                nodes.append([(lo[i], min(hi[i], a[i]), 0.0, False)])
+                nodes.append([inner])
             elif right[i] > 0:
-                nodes.append([(max(lo[i], b[i]), hi[i], 0.0, True)])
+                nodes.append([outer])
             else:
                 nodes.append([None])  # swept completely: pushed aside, no constraint here
 
@@ -757,7 +763,8 @@ class ClayModel:
                 j = int(np.argmin(tot))
                 step_cost.append(tot[j] + (0.0 if c is None else c[2]))
                 step_back.append(j)
-            cost, back = step_cost, back + [step_back]
+            cost = step_cost
+            back.append(step_back)
         j = int(np.argmin(cost))
         for node_i in range(len(nodes) - 1, -1, -1):
             c = nodes[node_i][j]
