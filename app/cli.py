@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("app.commands.dataset", "inspect a dataset (info) or export an episode's clouds and meshes"),
     "replay": ("app.commands.replay", "replay a recorded session headless through perception and the estimator"),
     "train": ("app.commands.train", "train a diffusion policy (dp3 | 2d | mesh encoder)"),
+    "checkpoint": ("app.commands.checkpoint", "show a policy checkpoint's settings, or store its weights as int8"),
     "rollout": ("app.commands.rollout", "roll a trained policy out in the simulated cell"),
     "eval": ("app.commands.eval", "evaluation suite: `eval mesh` (Table I), `eval policies` (Table II)"),
     "calibrate": ("app.commands.calibrate", "calibrate cameras to the wheel frame from the markers"),

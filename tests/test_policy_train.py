@@ -1,5 +1,7 @@
 """Training, checkpoints and inference on a tiny SYNTHETIC store (never real demonstrations)."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -239,3 +241,52 @@ def test_half_precision_export_is_half_the_size_and_acts_alike(store, tmp_path):
     pa = np.array([t.pose.position for t in ca.targets])
     pb = np.array([t.pose.position for t in cb.targets])
     assert np.max(np.abs(pa - pb)) < 1e-3  # within a millimetre
+
+
+def test_int8_export_is_a_quarter_of_the_size_and_acts_alike(trained, store, tmp_path, capsys):
+    from app.cli import main
+
+    _, out = trained
+    q = tmp_path / "q" / POLICY
+    assert main(["checkpoint", "int8", str(out / POLICY), "--out", str(q), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["weights"] == "int8" and info["train_command"].endswith("--export-int8")
+    assert q.stat().st_size < 0.35 * (out / POLICY).stat().st_size
+    ck = load_checkpoint(q)
+    assert {v.dtype for k, v in ck["weights"].items() if k in ck["weight_scales"]} == {torch.int8}
+    obs, pose = recorded_observation(store, 0), Pose(np.array([0.05, 0.0, 0.03]))
+    ca = DiffusionPolicy.from_checkpoint(out / POLICY, seed=1).act(obs, pose, 0.0)
+    cq = DiffusionPolicy.from_checkpoint(q, seed=1).act(obs, pose, 0.0)
+    pa = np.array([t.pose.position for t in ca.targets])
+    pq = np.array([t.pose.position for t in cq.targets])
+    assert 0 < np.max(np.abs(pa - pq)) < 1e-3  # changed, by less than a millimetre
+
+
+def test_train_export_int8_is_the_conversion_of_its_fp16_export(store, tmp_path):
+    from ropotter_core.policy.checkpoint import int8_checkpoint
+
+    cfg = PolicyConfig(encoder="2d", **TINY)
+    tc = dict(batch_size=16, steps=2, warmup_steps=1, export_fp16=True)
+    train(store, "2d", tmp_path / "a", cfg, TrainConfig(**tc), progress=False)
+    train(store, "2d", tmp_path / "b", cfg, TrainConfig(**tc, export_int8=True), progress=False)
+    conv, made = int8_checkpoint(load_checkpoint(tmp_path / "a")), load_checkpoint(tmp_path / "b")
+    assert conv["weight_scales"].keys() == made["weight_scales"].keys() and made["weight_scales"]
+    for k, v in made["weights"].items():
+        assert torch.equal(conv["weights"][k], v), k
+    for k, v in made["weight_scales"].items():
+        assert torch.equal(conv["weight_scales"][k], v), k
+
+
+def test_int8_refuses_a_training_state_an_int8_policy_and_no_out(trained, tmp_path, capsys):
+    from app.cli import main
+    from ropotter_core.policy.checkpoint import int8_checkpoint
+
+    _, out = trained
+    with pytest.raises(ValueError, match="exported policies"):
+        int8_checkpoint(load_checkpoint(out / LATEST))
+    with pytest.raises(ValueError, match="already int8"):
+        int8_checkpoint(int8_checkpoint(load_checkpoint(out / POLICY)))
+    before = (out / POLICY).read_bytes()
+    assert main(["checkpoint", "int8", str(out / POLICY)]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert (out / POLICY).read_bytes() == before

@@ -43,6 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--labels", default="success,unknown", help="episode labels to train on (default: all but failures)"
     )
     p.add_argument("--export-fp16", action="store_true", help="store policy.pt weights in half precision")
+    p.add_argument(
+        "--export-int8", action="store_true",
+        help="store policy.pt matrices as int8 with a scale per row (after --export-fp16 if both); "
+        "`ropotter checkpoint int8` does the same to an existing policy.pt",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -83,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
         export_fp16=args.export_fp16,
+        export_int8=args.export_int8,
     )
     labels = tuple(x.strip() for x in args.labels.split(",") if x.strip())
     result = train(

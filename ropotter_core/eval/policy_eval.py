@@ -87,40 +87,19 @@ def check_checkpoint(path: str | None, method: str) -> tuple[dict | None, str | 
     p = Path(path)
     if not p.is_file():
         return None, f"checkpoint {p} does not exist"
-    from ropotter_core.policy.checkpoint import load_checkpoint
+    from ropotter_core.policy.checkpoint import load_checkpoint, train_command
 
     try:
         ck = load_checkpoint(p, encoder=method)
     except (ValueError, RuntimeError, OSError, KeyError) as e:
         return None, f"checkpoint {p}: {e}"
     tc = ck.get("train_config") or {}
-    pc = ck.get("config") or {}
     return {
-        "train_command": train_command(p, ck["encoder"], ck.get("dataset_path"), tc, pc),
+        "train_command": train_command(ck, p),
         "path": str(p), "encoder": ck["encoder"], "dataset_path": ck.get("dataset_path"),
         "dataset_hash": ck.get("dataset_hash"), "step": ck.get("step"), "task": tc.get("task"),
         "sha256": file_sha256(p),  # identity by content: a clone or copy keeps --resume working
     }, None
-
-
-def train_command(path: Path, encoder: str, data: str | None, tc: dict, pc: dict) -> str:
-    """The `ropotter train` line that made a checkpoint, from what the checkpoint recorded."""
-    import shlex
-
-    parts = ["ropotter", "train", "--data", str(data), "--encoder", encoder, "--out", str(path.parent)]
-    if tc.get("task"):
-        parts += ["--task", str(tc["task"])]
-    for k in ("steps", "batch_size", "lr", "warmup_steps", "seed"):
-        if tc.get(k) is not None:
-            parts += [f"--{k.replace('_', '-')}", str(tc[k])]
-    if pc.get("down_dims"):
-        parts += ["--down-dims", ",".join(str(d) for d in pc["down_dims"])]
-    for k in ("horizon", "n_action_steps", "n_obs_steps"):
-        if pc.get(k) is not None:
-            parts += [f"--{k.replace('_', '-')}", str(pc[k])]
-    if tc.get("export_fp16"):
-        parts += ["--export-fp16"]
-    return " ".join(shlex.quote(x) for x in parts)
 
 
 @dataclass(frozen=True)

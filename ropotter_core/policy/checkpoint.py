@@ -85,12 +85,104 @@ def load_checkpoint(path: str | Path, encoder: str | None = None, map_location: 
     return ckpt
 
 
+def quantize_int8(weights: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """Matrices and kernels to int8 with one fp16 scale per output row (symmetric, max-abs); biases,
+    norms and integer buffers unchanged. A quarter of fp32 on disk: the shipped models fit the repo.
+
+    Returns ``(weights, scales)``: ``weights[k]`` is int8 exactly where ``scales`` has ``k``."""
+    out, scales = {}, {}
+    for k, v in weights.items():
+        if v.is_floating_point() and v.ndim >= 2:
+            rows = v.detach().cpu().float().reshape(v.shape[0], -1)
+            s = (rows.abs().amax(dim=1) / 127.0).clamp_min(1e-8).half()
+            out[k] = (rows / s.float()[:, None]).round().clamp(-127, 127).to(torch.int8).reshape(v.shape)
+            scales[k] = s
+        else:
+            out[k] = v
+    return out, scales
+
+
+def dequantize(weights: dict[str, torch.Tensor], scales: dict[str, torch.Tensor] | None) -> dict[str, torch.Tensor]:
+    """float32 weights from an fp32, fp16 or int8 (``scales``) export."""
+    scales = scales or {}
+    out = {}
+    for k, v in weights.items():
+        if k in scales:
+            out[k] = (v.float().reshape(v.shape[0], -1) * scales[k].float()[:, None]).reshape(v.shape)
+        else:
+            out[k] = v.float() if v.is_floating_point() else v
+    return out
+
+
+def int8_checkpoint(ckpt: dict) -> dict:
+    """An exported (inference-only) checkpoint with its weights quantised by :func:`quantize_int8`."""
+    if ckpt.get("ema_weights") is not None or "optimizer" in ckpt:
+        raise ValueError("int8 is for exported policies (policy.pt), not a training state (latest.pt)")
+    if ckpt.get("weight_scales"):
+        raise ValueError("checkpoint is already int8")
+    weights, scales = quantize_int8(ckpt["weights"])
+    tc = {**(ckpt.get("train_config") or {}), "export_int8": True}
+    return {**ckpt, "weights": weights, "weight_scales": scales, "train_config": tc}
+
+
+def train_command(ckpt: dict, path: str | Path) -> str:
+    """The `ropotter train` line that made a checkpoint, from what the checkpoint recorded."""
+    import shlex
+
+    path = Path(path)
+    path = path / "policy.pt" if path.is_dir() else path
+    encoder, data = ckpt["encoder"], ckpt.get("dataset_path")
+    tc, pc = ckpt.get("train_config") or {}, ckpt.get("config") or {}
+    parts = ["ropotter", "train", "--data", str(data), "--encoder", encoder, "--out", str(path.parent)]
+    if tc.get("task"):
+        parts += ["--task", str(tc["task"])]
+    for k in ("steps", "batch_size", "lr", "warmup_steps", "seed"):
+        if tc.get(k) is not None:
+            parts += [f"--{k.replace('_', '-')}", str(tc[k])]
+    if pc.get("down_dims"):
+        parts += ["--down-dims", ",".join(str(d) for d in pc["down_dims"])]
+    for k in ("horizon", "n_action_steps", "n_obs_steps"):
+        if pc.get(k) is not None:
+            parts += [f"--{k.replace('_', '-')}", str(pc[k])]
+    parts += [f"--export-{x}" for x in ("fp16", "int8") if tc.get(f"export_{x}")]
+    return " ".join(shlex.quote(x) for x in parts)
+
+
+def checkpoint_info(ckpt: dict, path: str | Path) -> dict:
+    """What a person asks of a checkpoint: model, data, training, precision and size."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "policy.pt"
+    w = ckpt["weights"]
+    tc = ckpt.get("train_config") or {}
+    kind = "int8" if ckpt.get("weight_scales") else ("fp16" if any(v.dtype == torch.float16 for v in w.values()) else "fp32")
+    return {
+        "path": str(path),
+        "bytes": path.stat().st_size,
+        "encoder": ckpt["encoder"],
+        "task": ckpt.get("task"),
+        "weights": "training state (optimiser, EMA)" if ckpt.get("ema_weights") is not None else kind,
+        "params": int(sum(v.numel() for v in w.values() if v.is_floating_point() or v.dtype == torch.int8)),
+        "step": ckpt.get("step"),
+        "dataset_path": ckpt.get("dataset_path"),
+        "dataset_hash": ckpt.get("dataset_hash"),
+        "n_episodes": ckpt.get("n_episodes"),
+        "horizon": ckpt["config"].get("horizon"),
+        "n_obs_steps": ckpt["config"].get("n_obs_steps"),
+        "n_action_steps": ckpt["config"].get("n_action_steps"),
+        "batch_size": tc.get("batch_size"),
+        "train_command": train_command(ckpt, path),
+    }
+
+
 def core_from_checkpoint(ckpt: dict, use_ema: bool = True) -> DiffusionPolicyCore:
     """Rebuild the network (EMA weights when present and asked for) and its normalisers."""
     cfg = PolicyConfig.from_dict(dict(ckpt["config"]))
     net = DiffusionPolicyNet(cfg)
-    weights = ckpt.get("ema_weights") if use_ema and ckpt.get("ema_weights") is not None else ckpt["weights"]
-    weights = {k: v.float() if v.is_floating_point() else v for k, v in weights.items()}  # fp16 export
+    if use_ema and ckpt.get("ema_weights") is not None:
+        weights = dequantize(ckpt["ema_weights"], None)
+    else:
+        weights = dequantize(ckpt["weights"], ckpt.get("weight_scales"))
     try:
         net.load_state_dict(weights, strict=True)
     except RuntimeError as e:

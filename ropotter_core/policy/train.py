@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ropotter_core.policy.checkpoint import load_checkpoint, save_checkpoint
+from ropotter_core.policy.checkpoint import int8_checkpoint, load_checkpoint, save_checkpoint
 from ropotter_core.policy.dataset import PolicySamples, load_samples
 from ropotter_core.policy.diffusion import DiffusionPolicyCore, Normalizers
 from ropotter_core.policy.model import DiffusionPolicyNet, PolicyConfig, count_parameters
@@ -43,7 +43,8 @@ class TrainConfig:
     checkpoint_every: int = 500
     seed: int = 0
     device: str = "cpu"
-    export_fp16: bool = False  # policy.pt weights in half precision: half the size (default models)
+    export_fp16: bool = False  # policy.pt weights in half precision: half the size
+    export_int8: bool = False  # policy.pt matrices in int8, a scale per row (after fp16 if both): a quarter
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -265,7 +266,8 @@ def train(
             dt = torch.float16 if tc.export_fp16 else torch.float32
             sd = ema_net.state_dict()
             weights = {k: v.cpu().to(dt) if v.is_floating_point() else v.cpu() for k, v in sd.items()}
-            return {**base, "weights": weights, "ema_weights": None}
+            exported = {**base, "weights": weights, "ema_weights": None}
+            return int8_checkpoint(exported) if tc.export_int8 else exported
         return {
             **base,
             "weights": {k: v.cpu() for k, v in net.state_dict().items()},
