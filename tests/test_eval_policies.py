@@ -68,6 +68,10 @@ def test_report_with_a_missing_checkpoint_and_resume(setup, tmp_path, capsys):
         assert (out / f).stat().st_size > 0
     md = (out / "report.md").read_text()
     assert "Table II" in md and "RoPotter-Mesh" in md and "no checkpoint" in md and str(setup["clip"]) in md
+    # one rollout a cell says nothing about 80 %: both shares carry their interval and are undecided
+    tg = res["policies"]["targets"]
+    assert set(tg["undecided_at_300g"]) == {"dp3_wide", "2d_wide"}
+    assert "dp3_wide" in md.split("Too few rollouts to tell")[1].splitlines()[0]
     assert len(list((out / "renders").glob("*.png"))) == 5  # 3 demos + 2 rollouts
     # interrupted or not: --resume reuses every finished rollout, without it the folder is refused
     assert main(argv) == 2
@@ -153,6 +157,21 @@ def test_a_rollout_runs_on_a_fixed_thread_count_whatever_the_caller_set(setup):
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(1)
+
+
+def test_target_shares_carry_exact_intervals_and_say_which_are_undecided():
+    from ropotter_core.eval.policy_eval import clopper_pearson, targets
+
+    assert clopper_pearson(8, 10) == pytest.approx((0.4439, 0.9748), abs=1e-4)
+    assert clopper_pearson(24, 30) == pytest.approx((0.6143, 0.9229), abs=1e-4)
+    assert clopper_pearson(0, 10)[0] == 0.0 and clopper_pearson(10, 10)[1] == 1.0
+    cell = lambda m, k, n: {"method": m, "task": "tall", "mass_g": 300, "n": n, "within_tol": k,  # noqa: E731
+                            "within_tol_fraction": k / n}
+    tg = targets([cell("dp3", 29, 30), cell("2d", 9, 10), cell("mesh", 5, 30)], None)
+    assert tg["all_methods_80pct_at_300g"] is False
+    # 29/30: 83-100 % (met beyond doubt); 9/10: 55-100 % (undecided); 5/30: 6-35 % (missed beyond doubt)
+    assert tg["undecided_at_300g"] == ["2d_tall"]
+    assert tg["within_tol_at_300g_ci95"]["dp3_tall"][0] > 0.8 > tg["within_tol_at_300g_ci95"]["mesh_tall"][1]
 
 
 def test_failures_are_classified_from_the_rollout():

@@ -416,12 +416,30 @@ def _clip_scores(clip, render_cfg, demos, by_cell, cfg) -> dict:
                                  if r["key"] in feats}}
 
 
+TARGET_FRACTION = 0.8  # issue 8: at 300 g, this share of every method's rollouts within tolerance
+
+
+def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Exact binomial interval for k successes in n: what 8/10 can and cannot say about a rate."""
+    from scipy.stats import beta
+
+    a = (1.0 - level) / 2.0
+    lo = 0.0 if k == 0 else float(beta.ppf(a, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(1.0 - a, k + 1, n - k))
+    return lo, hi
+
+
 def targets(cells: list[dict], cfg: PolicyEvalConfig) -> dict:
-    """The issue's targets: >= 80 % within tol at 300 g for every method; 2D / Mesh vs DP3 at 250 / 350 g."""
-    at300 = {}
+    """The issue's targets: >= 80 % within tol at 300 g for every method; 2D / Mesh vs DP3 at 250 / 350 g.
+
+    With the 95 % interval of each share: at 10 rollouts a cell at 8/10 may be anywhere in 44-97 %, so
+    ``undecided_at_300g`` names the cells whose interval holds the target on both sides."""
+    at300, ci300 = {}, {}
     for c in cells:
         if c["mass_g"] == 300 and c["n"]:
-            at300[f"{c['method']}_{c['task']}"] = c["within_tol_fraction"]
+            key = f"{c['method']}_{c['task']}"
+            at300[key] = c["within_tol_fraction"]
+            ci300[key] = clopper_pearson(int(c["within_tol"]), int(c["n"]))
     cmp = {}
     for c in cells:
         if c["method"] == "dp3" or c["mass_g"] not in (250, 350) or not c["n"]:
@@ -436,7 +454,9 @@ def targets(cells: list[dict], cfg: PolicyEvalConfig) -> dict:
         }
     return {
         "within_tol_at_300g": at300,
-        "all_methods_80pct_at_300g": bool(at300) and all(v >= 0.8 for v in at300.values()),
+        "within_tol_at_300g_ci95": ci300,
+        "all_methods_80pct_at_300g": bool(at300) and all(v >= TARGET_FRACTION for v in at300.values()),
+        "undecided_at_300g": [k for k, (lo, hi) in ci300.items() if lo < TARGET_FRACTION <= hi],
         "vs_dp3_at_250_350g": cmp,
         "proposed_beat_dp3_everywhere": bool(cmp) and all(v["beats_dp3"] for v in cmp.values()),
     }

@@ -180,6 +180,12 @@ def _beat(tg: dict) -> str:
     return "yes, everywhere" if tg["proposed_beat_dp3_everywhere"] else "no"
 
 
+def _share(key: str, v: float, tg: dict) -> str:
+    lo, hi = (tg.get("within_tol_at_300g_ci95") or {}).get(key, (None, None))
+    ci = f" [{_fmt(100 * lo, 0)}–{_fmt(100 * hi, 0)}]" if lo is not None else ""
+    return f"{key} {_fmt(100 * v, 0)} %{ci}"
+
+
 def _vs(key: str, v: dict) -> str:
     return f"{key}: {_fmt(v['bcd_median_mm'])} vs DP3 {_fmt(v['dp3_bcd_median_mm'])} mm"
 
@@ -216,7 +222,10 @@ def write_report(res: dict, out: Path, commands: list[str], mesh: dict | None, f
     md += ["### Targets", "",
            f"- ≥ 80 % of rollouts within 5 mm of the goal's diameter and height at 300 g, every method: "
            f"**{'met' if tg['all_methods_80pct_at_300g'] else 'NOT met'}** "
-           f"({', '.join(f'{k} {_fmt(100 * v, 0)} %' for k, v in tg['within_tol_at_300g'].items()) or 'no data'})",
+           f"({', '.join(_share(k, v, tg) for k, v in tg['within_tol_at_300g'].items()) or 'no data'}; "
+           "95 % intervals in brackets)",
+           f"- Too few rollouts to tell whether these reach 80 % (the interval holds 80 % and less): "
+           f"{', '.join(tg.get('undecided_at_300g') or []) or 'none'}",
            f"- RoPotter-2D / -Mesh beat DP3 (lower median BCD) at 250 and 350 g: "
            f"**{_beat(tg)}** "
            f"({'; '.join(_vs(k, v) for k, v in tg['vs_dp3_at_250_350g'].items()) or 'no data'})",
