@@ -128,6 +128,40 @@ def test_tall_expert_crosses_the_rim_at_its_clearance(clearance):
     assert p[over, 2].min() >= h + cfg.finger.radius + clearance - 1e-3
 
 
+def test_slips_send_inside_passes_a_few_mm_too_far_out_and_change_nothing_else():
+    """A slipping expert's inside passes each go 2-5 mm further out than the same expert's without slips
+    (a slip is not remembered: the next pass steps on from the plan), its style is the same, and with
+    slips 0 it makes exactly the demo it made before the option existed."""
+    od, h = 0.07, 0.04
+    clouds = lambda t: _bowl_cloud(od, h, t)  # noqa: E731
+
+    def deep_inside_radii(targets) -> np.ndarray:
+        """Median radius of each run of targets deep inside the bowl (the inside passes going down)."""
+        p = np.array([x.pose.position for x in targets])
+        r = np.hypot(p[:, 0], p[:, 1])
+        deep = (p[:, 2] < h - 0.01) & (r > 0.005) & (r < od / 2 - 0.004)
+        edges = np.flatnonzero(np.diff(np.r_[0, deep.astype(int), 0]))
+        return np.array([np.median(r[k:j]) for k, j in zip(edges[::2], edges[1::2], strict=True)])
+
+    cfg = dict(task="tall", mass_kg=0.3, max_passes=4)
+    base = _drive(BowlExpert(ExpertConfig(**cfg), seed=2), clouds, 90.0)
+    again = _drive(BowlExpert(ExpertConfig(**cfg, slips=0.0), seed=2), clouds, 90.0)
+    assert np.array_equal([x.pose.position for x in base], [x.pose.position for x in again])
+    ex = BowlExpert(ExpertConfig(**cfg, slips=1.0), seed=2)
+    assert ex.style == BowlExpert(ExpertConfig(task="tall", mass_kg=0.3), seed=2).style
+    slipped = _drive(ex, clouds, 90.0)
+    r0, r1 = deep_inside_radii(base), deep_inside_radii(slipped)
+    assert len(r0) == len(r1) >= 4 and ex.slips == ex.phases.count("slip") >= 3
+    assert abs(r1[0] - r0[0]) < 1e-9  # the opening does not slip
+    # each pass 2-5 mm out (with the hand's tremor): were slips remembered, they would add up pass by pass
+    assert np.all((r1[1:] - r0[1:] > 0.0015) & (r1[1:] - r0[1:] < 0.0055)), (r1 - r0) * 1e3
+    with pytest.raises(ValueError, match="slips"):
+        ExpertConfig(task="tall", slips=2.0)
+    with pytest.raises(ValueError, match="slip"):
+        plan_demos("tall", 2, 0.3, slips=-0.5)
+    assert {s.slips for s in plan_demos("wide", 3, 0.3, slips=0.2)} == {0.2}
+
+
 def test_hesitation_stops_the_finger_partway_along_moves_and_changes_nothing_else():
     """A hesitating expert holds still for 0.1-0.3 s in the middle of long moves (not only at their ends),
     keeps its style, and without hesitation makes exactly the demo it made before the option existed."""

@@ -18,6 +18,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hesitation", type=float, default=0.0, metavar="P",
                    help="chance (0-1) that the expert stops 0.1-0.3 s partway along a move of 10 mm or more, as a "
                         "hand on a gamepad does (default 0; docs/demos.md says why a policy learns from it)")
+    p.add_argument("--slips", type=float, default=0.0, metavar="P",
+                   help="chance (0-1) that an inside pass goes 2-5 mm too far out, which the expert then draws "
+                        "back in: demos of the way back from a too-wide wall (default 0)")
     p.add_argument("--no-frames", action="store_true", help="do not record raw camera frames")
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -32,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     res = generate(args.out, args.task, args.n, args.mass / 1e3, args.mass_jitter / 1e3, workers=args.workers,
                    frames=not args.no_frames, force=args.force, seed=args.seed, progress=True,
                    rim_clearance=None if args.rim_clearance is None else args.rim_clearance / 1e3,
-                   hesitation=args.hesitation)
+                   hesitation=args.hesitation, slips=args.slips)
     if not args.json:
         for d in res["demos"]:
             od = "n/a" if d["od_mm"] is None else f"{d['od_mm']:.1f}"

@@ -54,6 +54,9 @@ _RIM_CLEARANCE = {"wide": 0.015, "tall": 0.015}
 # finger slow mid-pass -- states a flawless expert never visits and a policy that slows reaches (below)
 _HESITATION_S = (0.1, 0.3)
 _HESITATION_MIN_MOVE = 0.010  # m: only moves along a pass or across the bowl hesitate
+# A slip (``ExpertConfig.slips``) sends one inside pass this much further out than planned (m); the expert
+# measures the wider bowl and draws it back in, as it would any too-wide bowl
+_SLIP_M = (0.002, 0.005)
 
 
 def _depth_share(frac: float) -> float:
@@ -106,6 +109,12 @@ class ExpertConfig:
     # so once slowed mid-pass it stays slow; hesitations put slow mid-pass states with full-speed
     # continuations into the demos. 0: none (and the same demos as before the option existed)
     hesitation: float = 0.0
+    # chance that an inside pass goes 2-5 mm further out than planned, a slip of the hand, and the next
+    # passes correct it. Why: the policies' misses end in states the flawless expert never reaches (tall,
+    # session 8: a late inside pass leaves the wall 8-17 mm too wide and the policy hovers over the rim), so
+    # no demo shows the way back; slips put such states and their corrections into the demos (the idea of
+    # DART, Laskey et al. 2017). 0: none (and the same demos as before the option existed)
+    slips: float = 0.0
     settle_revs: float = 1.05  # an observation must start this many revolutions after a pass ended
     wheel_rate_hz: float = 3.0
     finger: FingerGeometry = field(default_factory=FingerGeometry)
@@ -123,6 +132,8 @@ class ExpertConfig:
             raise ValueError(f"rim clearance must be within 0..30 mm, got {self.clearance * 1e3:g} mm")
         if not (np.isfinite(self.hesitation) and 0.0 <= self.hesitation <= 1.0):
             raise ValueError(f"hesitation must be a probability within 0..1, got {self.hesitation}")
+        if not (np.isfinite(self.slips) and 0.0 <= self.slips <= 1.0):
+            raise ValueError(f"slips must be a probability within 0..1, got {self.slips}")
 
 
 @dataclass(frozen=True)
@@ -179,6 +190,8 @@ class BowlExpert:
         self._hesitate_s = 0.0
         self._resume: _Move | None = None
         self.hesitations = 0
+        self._slip_rng = np.random.default_rng([self.seed, 2])  # its own stream, as the hesitations'
+        self.slips = 0
         self.style = self._style_given or ExpertStyle.sample(self.rng)
         self._script = self._plan()
         self._cmd = None
@@ -352,10 +365,11 @@ class BowlExpert:
             elif d_h < -cfg.tol_h or d_od < -cfg.tol_od:
                 self.phases.append("inside")
                 ri = min(ri + st.step * float(self.rng.uniform(0.8, 1.2)), R - w_min - rho)
-                yield _Move(ri, zc, st.speed)
+                r_pass = self._slip(ri)
+                yield _Move(r_pass, zc, st.speed)
                 yield _Pause(st.pause_s * 0.5)
-                yield _Move(ri, zf, st.speed)
-                yield _Move(ri, zc, st.speed)
+                yield _Move(r_pass, zf, st.speed)
+                yield _Move(r_pass, zc, st.speed)
             if m.outer_diameter / 2 > R + cfg.tol_od:
                 self.phases.append("outside")
                 # drawing in lifts the wall (~2.5x the draw on thick walls): near the height, draw in less
@@ -427,14 +441,15 @@ class BowlExpert:
                 self.phases.append("inside" if frac >= 1.0 else "inside-top")
                 ri = min(ri + frac * st.step * float(self.rng.uniform(0.8, 1.2)), ri_max)
                 last = (m.height, frac)
-                yield _Move(ri, zc, st.speed)
+                r_pass = self._slip(ri)  # a slip is not remembered: the next pair steps on from ri
+                yield _Move(r_pass, zc, st.speed)
                 yield _Pause(st.pause_s * 0.5)
-                yield _Move(ri, m.height - frac * (m.height - zf), st.speed)
+                yield _Move(r_pass, m.height - frac * (m.height - zf), st.speed)
                 # up and across at the height planned from the rim measured before the pair: what the
                 # inside pass raised more than ``clearance`` above it is swept off (a trim), which keeps
                 # each pair's lift small near the goal; too low a crossing cuts a ring off the wall, which
                 # then slumps (see _RIM_CLEARANCE)
-                yield _Move(ri, zc, st.speed)
+                yield _Move(r_pass, zc, st.speed)
             self.phases.append("outside")
             ro = max(R, m.outer_diameter / 2 - st.draw_in) + rho
             yield _Move(ro, zc, st.speed)
@@ -442,6 +457,14 @@ class BowlExpert:
             # a little deeper than the inside pass: what it bulged out below its reach is drawn back too
             yield _Move(ro, m.height - min(frac + 0.3, 1.0) * (m.height - rho - 0.0025), st.speed)
             yield _Move(ro, zc, st.speed)
+
+    def _slip(self, ri: float) -> float:
+        """Where this inside pass goes: ``ri``, or now and then (``config.slips``) a few mm further out."""
+        if self.config.slips > 0 and self._slip_rng.random() < self.config.slips:
+            self.slips += 1
+            self.phases.append("slip")
+            return ri + float(self._slip_rng.uniform(*_SLIP_M))
+        return ri
 
     def _p_r(self) -> float:
         return float(np.hypot(*self._p[:2])) if self._p is not None else 0.0

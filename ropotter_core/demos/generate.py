@@ -32,11 +32,12 @@ class DemoSpec:
     seed: int
     rim_clearance: float | None = None  # the expert's clearance over the rim (m); None: the task's default
     hesitation: float = 0.0  # the expert's chance of stopping partway along a move (ExpertConfig.hesitation)
+    slips: float = 0.0  # the expert's chance of an inside pass 2-5 mm too far out (ExpertConfig.slips)
 
 
 def plan_demos(task: str, n: int, mass_kg: float, mass_jitter_kg: float = 0.0, seed: int = 0,
-               rim_clearance: float | None = None, hesitation: float = 0.0) -> list[DemoSpec]:
-    """The demos to make; ValueError on a bad task, count, mass, clearance or hesitation."""
+               rim_clearance: float | None = None, hesitation: float = 0.0, slips: float = 0.0) -> list[DemoSpec]:
+    """The demos to make; ValueError on a bad task, count, mass, clearance, hesitation or slip chance."""
     if task not in BOWL_GOALS:
         raise ValueError(f"task must be one of {sorted(BOWL_GOALS)}, got {task!r}")
     if not (isinstance(n, int) and n >= 1):
@@ -46,26 +47,28 @@ def plan_demos(task: str, n: int, mass_kg: float, mass_jitter_kg: float = 0.0, s
     lo, hi = mass_kg - mass_jitter_kg, mass_kg + mass_jitter_kg
     if lo < 0.1 or hi > 0.6:
         raise ValueError(f"clay mass range {lo * 1e3:.0f}..{hi * 1e3:.0f} g is outside 100..600 g")
-    # refuses a bad clearance or hesitation before any work
-    ExpertConfig(task=task, mass_kg=mass_kg, clearance=rim_clearance, hesitation=hesitation)
+    # refuses a bad clearance, hesitation or slip chance before any work
+    ExpertConfig(task=task, mass_kg=mass_kg, clearance=rim_clearance, hesitation=hesitation, slips=slips)
     out = []
     for i in range(n):
         rng = np.random.default_rng([seed + i, 7])
         m = float(mass_kg + rng.uniform(-mass_jitter_kg, mass_jitter_kg)) if mass_jitter_kg > 0 else float(mass_kg)
-        out.append(DemoSpec(i, task, round(m, 6), seed + i, rim_clearance, hesitation))
+        out.append(DemoSpec(i, task, round(m, 6), seed + i, rim_clearance, hesitation, slips))
     return out
 
 
 def run_demo(spec: DemoSpec, recorder: Recorder, kinematics: Any = None, max_seconds: float = 180.0) -> dict:
     """One expert bowl, recorded as one episode. Returns what happened (perceived and true, mm)."""
-    cfg = ExpertConfig(task=spec.task, mass_kg=spec.mass_kg, clearance=spec.rim_clearance, hesitation=spec.hesitation)
+    cfg = ExpertConfig(task=spec.task, mass_kg=spec.mass_kg, clearance=spec.rim_clearance, hesitation=spec.hesitation,
+                       slips=spec.slips)
     expert = BowlExpert(cfg, seed=spec.seed)
     session = Session(SessionConfig(task=spec.task, mass_kg=spec.mass_kg, seed=spec.seed),
                       input_source=expert, recorder=recorder, kinematics=kinematics)
     goal = BOWL_GOALS[spec.task]
     recorder.start(spec.task, spec.mass_kg, seed=spec.seed, operator="scripted-expert", source="expert", goal=goal,
                    extra={"style": asdict(expert.style), "demo_index": spec.index,
-                          "rim_clearance_m": expert.config.clearance, "hesitation": expert.config.hesitation})
+                          "rim_clearance_m": expert.config.clearance, "hesitation": expert.config.hesitation,
+                          "slip_chance": expert.config.slips})
     t0 = time.perf_counter()
     session.run(until=lambda _: expert.done, max_seconds=max_seconds)
     wall = time.perf_counter() - t0
@@ -81,13 +84,14 @@ def run_demo(spec: DemoSpec, recorder: Recorder, kinematics: Any = None, max_sec
     info = recorder.stop(
         label="failure" if flags else "success", flags=tuple(flags), final_od_m=rep.final_od,
         final_height_m=rep.final_height, passes=rep.passes, phases=list(rep.phases), gt_final_od_m=gt_od,
-        gt_final_height_m=gt_h, wall_s=wall, hesitations=expert.hesitations,
+        gt_final_height_m=gt_h, wall_s=wall, hesitations=expert.hesitations, slips=expert.slips,
     )
     return {
         "index": spec.index, "seed": spec.seed, "mass_g": spec.mass_kg * 1e3, "episode": info.index,
         "od_mm": None if rep.final_od is None else rep.final_od * 1e3,
         "height_mm": None if rep.final_height is None else rep.final_height * 1e3,
-        "gt_od_mm": gt_od * 1e3, "gt_height_mm": gt_h * 1e3, "passes": rep.passes, "hesitations": expert.hesitations, "flags": list(info.flags),
+        "gt_od_mm": gt_od * 1e3, "gt_height_mm": gt_h * 1e3, "passes": rep.passes, "hesitations": expert.hesitations, "slips": expert.slips,
+        "flags": list(info.flags),
         "label": info.label, "virtual_s": info.duration_s, "wall_s": wall, "ticks": info.n_ticks,
     }
 
@@ -124,9 +128,10 @@ def generate(
     progress: bool = True,
     rim_clearance: float | None = None,
     hesitation: float = 0.0,
+    slips: float = 0.0,
 ) -> dict:
     """Make ``n`` demos into a new store at ``out`` (refused if it exists, unless ``force``)."""
-    specs = plan_demos(task, n, mass_kg, mass_jitter_kg, seed, rim_clearance, hesitation)
+    specs = plan_demos(task, n, mass_kg, mass_jitter_kg, seed, rim_clearance, hesitation, slips)
     if not (isinstance(workers, int) and workers >= 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     out = Path(out)
