@@ -110,10 +110,9 @@ class ExpertConfig:
     # continuations into the demos. 0: none (and the same demos as before the option existed)
     hesitation: float = 0.0
     # chance that an inside pass goes 2-5 mm further out than planned, a slip of the hand, and the next
-    # passes correct it. Why: the policies' misses end in states the flawless expert never reaches (tall,
-    # session 8: a late inside pass leaves the wall 8-17 mm too wide and the policy hovers over the rim), so
-    # no demo shows the way back; slips put such states and their corrections into the demos (the idea of
-    # DART, Laskey et al. 2017). 0: none (and the same demos as before the option existed)
+    # passes correct it. Why: most tall misses (session 8) end with a wall 5-17 mm too wide and the policy
+    # hovering over the rim; slips put walls pushed out further than the plan, and their correction, into
+    # the demos (the idea of DART, Laskey et al. 2017). 0: none (and the same demos as before the option existed)
     slips: float = 0.0
     settle_revs: float = 1.05  # an observation must start this many revolutions after a pass ended
     wheel_rate_hz: float = 3.0
