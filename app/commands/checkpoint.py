@@ -14,13 +14,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from app.cli import print_result
     from ropotter_core.policy.checkpoint import (
         checkpoint_info,
         int8_checkpoint,
         load_checkpoint,
+        policy_file,
         save_checkpoint,
     )
 
@@ -28,9 +27,7 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "int8":
         if args.out is None:
             raise ValueError("checkpoint int8: give --out (PATH itself to replace it)")
-        out = Path(args.out)
-        if out.is_dir():
-            out = out / "policy.pt"
+        out = policy_file(args.out)
         save_checkpoint(out, int8_checkpoint(ck))
         ck, args.path = load_checkpoint(out), out
     print_result(checkpoint_info(ck, args.path), args.json)

@@ -48,12 +48,16 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
     return path
 
 
+def policy_file(path: str | Path) -> Path:
+    """``path`` itself, or the policy.pt inside a `ropotter train --out` folder."""
+    path = Path(path)
+    return path / "policy.pt" if path.is_dir() else path
+
+
 def load_checkpoint(path: str | Path, encoder: str | None = None, map_location: str = "cpu") -> dict:
     """Read and validate a checkpoint dict (weights not yet applied). ``path`` may be a `ropotter train`
     output folder: its policy.pt is read."""
-    path = Path(path)
-    if path.is_dir() and (path / "policy.pt").is_file():
-        path = path / "policy.pt"
+    path = policy_file(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
@@ -129,8 +133,7 @@ def train_command(ckpt: dict, path: str | Path) -> str:
     """The `ropotter train` line that made a checkpoint, from what the checkpoint recorded."""
     import shlex
 
-    path = Path(path)
-    path = path / "policy.pt" if path.is_dir() else path
+    path = policy_file(path)
     encoder, data = ckpt["encoder"], ckpt.get("dataset_path")
     tc, pc = ckpt.get("train_config") or {}, ckpt.get("config") or {}
     parts = ["ropotter", "train", "--data", str(data), "--encoder", encoder, "--out", str(path.parent)]
@@ -150,9 +153,7 @@ def train_command(ckpt: dict, path: str | Path) -> str:
 
 def checkpoint_info(ckpt: dict, path: str | Path) -> dict:
     """What a person asks of a checkpoint: model, data, training, precision and size."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "policy.pt"
+    path = policy_file(path)
     w = ckpt["weights"]
     tc = ckpt.get("train_config") or {}
     kind = "int8" if ckpt.get("weight_scales") else ("fp16" if any(v.dtype == torch.float16 for v in w.values()) else "fp32")
