@@ -167,7 +167,7 @@ def test_target_shares_carry_exact_intervals_and_say_which_are_undecided():
     assert clopper_pearson(0, 10)[0] == 0.0 and clopper_pearson(10, 10)[1] == 1.0
     cell = lambda m, k, n: {"method": m, "task": "tall", "mass_g": 300, "n": n, "within_tol": k,  # noqa: E731
                             "within_tol_fraction": k / n}
-    tg = targets([cell("dp3", 29, 30), cell("2d", 9, 10), cell("mesh", 5, 30)], None)
+    tg = targets([cell("dp3", 29, 30), cell("2d", 9, 10), cell("mesh", 5, 30)])
     assert tg["all_methods_80pct_at_300g"] is False
     # 29/30: 83-100 % (met beyond doubt); 9/10: 55-100 % (undecided); 5/30: 6-35 % (missed beyond doubt)
     assert tg["undecided_at_300g"] == ["2d_tall"]

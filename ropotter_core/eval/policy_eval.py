@@ -345,7 +345,7 @@ def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
         "checkpoints": ck_info, "demos": {t: {"path": d.path, "n": len(d.clouds), "masses_kg": d.masses_kg}
                                           for t, d in demos.items()} | {t: e for t, e in demo_err.items()},
         "cells": cells, "reference": reference, "clip": {k: v for k, v in clip_info.items() if k != "reference"},
-        "targets": targets(cells, cfg), "problems": problems,
+        "targets": targets(cells), "problems": problems,
         "sweep": {"jobs": len(jobs), "ran": len(sweep.ran), "reused": len(sweep.reused), "failed": sweep.failed,
                   "not_run": len(sweep.not_run)},
         "max_seconds": seconds,
@@ -429,7 +429,7 @@ def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
     return lo, hi
 
 
-def targets(cells: list[dict], cfg: PolicyEvalConfig) -> dict:
+def targets(cells: list[dict]) -> dict:
     """The issue's targets: >= 80 % within tol at 300 g for every method; 2D / Mesh vs DP3 at 250 / 350 g.
 
     With the 95 % interval of each share: at 10 rollouts a cell at 8/10 may be anywhere in 44-97 %, so
