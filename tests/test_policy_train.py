@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from ropotter_core.data import schema
-from ropotter_core.policy.checkpoint import load_checkpoint, save_checkpoint
+from ropotter_core.policy.checkpoint import load_checkpoint, save_checkpoint, train_command
 from ropotter_core.policy.dataset import load_samples, recorded_observation
 from ropotter_core.policy.inference import DiffusionPolicy, NonFiniteActionError
 from ropotter_core.policy.model import PolicyConfig
@@ -156,6 +156,13 @@ def test_resume_continues_and_refuses_other_data(trained, store, tmp_path):
     )
     assert more.steps == 90 and len(more.losses) == 90
     assert more.losses[:80] == pytest.approx(res.losses)
+    # the continued model records both runs, and its train line replays them: one --steps 90 run re-plans
+    # the learning rate over 90 steps and would make another model
+    ck = load_checkpoint(out / POLICY)
+    assert ck["runs"] == [80, 90]
+    first, then = train_command(ck, out).split(" && ")
+    assert "--steps 80" in first and "--resume" not in first and "--horizon" in first
+    assert "--resume --steps 90" in then and "--horizon" not in then
     other = write_synthetic_dataset(tmp_path / "other.zarr", n_episodes=2, ticks_per_episode=32, seed=5)
     with pytest.raises(ValueError, match="hash differs"):
         train(other, "2d", out, train_cfg=TrainConfig(steps=100), resume=True, progress=False)

@@ -130,25 +130,39 @@ def int8_checkpoint(ckpt: dict) -> dict:
 
 
 def train_command(ckpt: dict, path: str | Path) -> str:
-    """The `ropotter train` line that made a checkpoint, from what the checkpoint recorded."""
+    """The `ropotter train` line(s) that made a checkpoint, from what the checkpoint recorded.
+
+    A model continued with ``--resume --steps N`` is not the model one ``--steps N`` run makes (the cosine
+    schedule is re-planned over each run's total), so each run is its own line, joined by ``&&``; the
+    runs share the last run's batch size, learning rate and seed (the only ones recorded)."""
     import shlex
 
     path = policy_file(path)
     encoder, data = ckpt["encoder"], ckpt.get("dataset_path")
     tc, pc = ckpt.get("train_config") or {}, ckpt.get("config") or {}
-    parts = ["ropotter", "train", "--data", str(data), "--encoder", encoder, "--out", str(path.parent)]
+    runs = [int(n) for n in ckpt.get("runs") or []] or [tc.get("steps")]
+    head = ["ropotter", "train", "--data", str(data), "--encoder", encoder, "--out", str(path.parent)]
     if tc.get("task"):
-        parts += ["--task", str(tc["task"])]
-    for k in ("steps", "batch_size", "lr", "warmup_steps", "seed"):
-        if tc.get(k) is not None:
-            parts += [f"--{k.replace('_', '-')}", str(tc[k])]
+        head += ["--task", str(tc["task"])]
+    shape: list[str] = []
     if pc.get("down_dims"):
-        parts += ["--down-dims", ",".join(str(d) for d in pc["down_dims"])]
+        shape += ["--down-dims", ",".join(str(d) for d in pc["down_dims"])]
     for k in ("horizon", "n_action_steps", "n_obs_steps"):
         if pc.get(k) is not None:
-            parts += [f"--{k.replace('_', '-')}", str(pc[k])]
-    parts += [f"--export-{x}" for x in ("fp16", "int8") if tc.get(f"export_{x}")]
-    return " ".join(shlex.quote(x) for x in parts)
+            shape += [f"--{k.replace('_', '-')}", str(pc[k])]
+    lines = []
+    for i, steps in enumerate(runs):
+        parts = head + (["--resume"] if i else [])
+        if steps is not None:
+            parts += ["--steps", str(steps)]
+        for k in ("batch_size", "lr", "warmup_steps", "seed"):
+            if tc.get(k) is not None:
+                parts += [f"--{k.replace('_', '-')}", str(tc[k])]
+        parts += [] if i else shape  # --resume takes the model shape from the checkpoint
+        if i == len(runs) - 1:
+            parts += [f"--export-{x}" for x in ("fp16", "int8") if tc.get(f"export_{x}")]
+        lines.append(" ".join(shlex.quote(x) for x in parts))
+    return " && ".join(lines)
 
 
 def checkpoint_info(ckpt: dict, path: str | Path) -> dict:
@@ -165,6 +179,7 @@ def checkpoint_info(ckpt: dict, path: str | Path) -> dict:
         "weights": "training state (optimiser, EMA)" if ckpt.get("ema_weights") is not None else kind,
         "params": int(sum(v.numel() for v in w.values() if v.is_floating_point() or v.dtype == torch.int8)),
         "step": ckpt.get("step"),
+        "runs": ckpt.get("runs"),  # --steps of each run (more than one: continued with --resume)
         "dataset_path": ckpt.get("dataset_path"),
         "dataset_hash": ckpt.get("dataset_hash"),
         "n_episodes": ckpt.get("n_episodes"),

@@ -229,7 +229,10 @@ def train(
     sched = get_scheduler("cosine", opt, num_warmup_steps=tc.warmup_steps, num_training_steps=total)
     ema = EMAModel(net.parameters(), decay=tc.ema_max_decay, use_ema_warmup=True, power=tc.ema_power)
     step, epoch, losses = 0, 0, []
+    runs = [total]  # the --steps of each run that made this model: `train_command` replays them in order
     if ckpt is not None:
+        runs = list(ckpt.get("runs") or [int((ckpt.get("train_config") or {}).get("steps") or ckpt["step"])])
+        runs += [total] if runs[-1] != total else []  # an interrupted run resumed to its own total is one run
         net.load_state_dict(ckpt["weights"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["lr_scheduler"])
@@ -258,6 +261,7 @@ def train(
             "n_episodes": samples.n_episodes,
             "n_samples": S,
             "step": step,
+            "runs": runs,
             "epoch": epoch,
             "losses": losses,
             "eval_loss_start": eval_start,
