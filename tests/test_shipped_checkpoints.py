@@ -13,6 +13,7 @@ from ropotter_core.policy.rollout import RolloutConfig, run_rollout
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 CKPTS = Path(__file__).resolve().parents[1] / "checkpoints"
+STEPS = {"wide": 3000, "tall": 6000}
 SHIPPED = [(m, t) for t in ("wide", "tall") for m in ("dp3", "2d", "mesh")]
 
 
@@ -23,7 +24,10 @@ def test_shipped_policy_loads_and_approaches_the_clay(method, task):
     info = checkpoint_info(ck, path)
     assert info["weights"] == "int8" and info["bytes"] < 2.5e6
     assert ck["config"]["horizon"] == 16 and ck["config"]["n_action_steps"] == 12
-    assert ck["step"] == 3000
+    # the tall models were continued to 6,000 steps in session 9 (checkpoints/README.md); the wide not yet
+    assert ck["step"] == STEPS[task]
+    if task == "tall":  # continued with --resume, so its train line is both runs
+        assert ck["runs"] == [3000, 6000] and " && " in info["train_command"]
     rep = run_rollout(
         DiffusionPolicy.from_checkpoint(path, seed=0),
         RolloutConfig(task=task, mass_kg=0.3, seconds=1.6),
