@@ -13,7 +13,8 @@ from ropotter_core.policy.rollout import RolloutConfig, run_rollout
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 CKPTS = Path(__file__).resolve().parents[1] / "checkpoints"
-STEPS = {"wide": 3000, "tall": 6000}
+# continued from 3,000 to 6,000 steps in session 9 (checkpoints/README.md): the tall three and 2d_wide
+STEPS = {"dp3_wide": 3000, "mesh_wide": 3000, "2d_wide": 6000, "dp3_tall": 6000, "2d_tall": 6000, "mesh_tall": 6000}
 SHIPPED = [(m, t) for t in ("wide", "tall") for m in ("dp3", "2d", "mesh")]
 
 
@@ -24,9 +25,8 @@ def test_shipped_policy_loads_and_approaches_the_clay(method, task):
     info = checkpoint_info(ck, path)
     assert info["weights"] == "int8" and info["bytes"] < 2.5e6
     assert ck["config"]["horizon"] == 16 and ck["config"]["n_action_steps"] == 12
-    # the tall models were continued to 6,000 steps in session 9 (checkpoints/README.md); the wide not yet
-    assert ck["step"] == STEPS[task]
-    if task == "tall":  # continued with --resume, so its train line is both runs
+    assert ck["step"] == STEPS[f"{method}_{task}"]
+    if ck["step"] == 6000:  # continued with --resume, so its train line is both runs
         assert ck["runs"] == [3000, 6000] and " && " in info["train_command"]
     rep = run_rollout(
         DiffusionPolicy.from_checkpoint(path, seed=0),
