@@ -88,7 +88,7 @@ def test_report_with_a_missing_checkpoint_and_resume(setup, tmp_path, capsys):
 
 
 def test_resume_knows_a_checkpoint_by_its_content_not_its_mtime(setup, tmp_path, capsys):
-    """A clone or a copy gives the same weights a new mtime: their rollouts are still reused. Weights
+    """A clone or a copy gives the same weights a new mtime or path: their rollouts are still reused. Weights
     retrained in place are another job: refused, not silently mixed into the table."""
     import os
     import shutil
@@ -105,6 +105,11 @@ def test_resume_knows_a_checkpoint_by_its_content_not_its_mtime(setup, tmp_path,
     f = ck / "dp3_wide" / "policy.pt"
     os.utime(f, (1e9, 1e9))
     assert main([*argv, "--resume"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["sweep"]["reused"] == 1
+    # evaluated where it was trained, then copied into checkpoints/: the same model, its rollouts reused
+    moved = tmp_path / "installed"
+    shutil.copytree(ck, moved)
+    assert main([*argv[:3], str(moved), *argv[4:], "--resume"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["sweep"]["reused"] == 1
     d = torch.load(f, map_location="cpu", weights_only=False)
     w = next(iter(d["weights"].values()))

@@ -50,6 +50,14 @@ def test_existing_results_need_resume_and_the_same_job(tmp_path):
     changed = [{"key": "j0", "seed": 99}, {"key": "j1", "seed": 1}]
     with pytest.raises(SweepError, match="different job"):
         run_sweep(changed, tmp_path, FN, workers=1, resume=True, progress=False)
+    # a key named in same_except says where, not what: a job that moved is the same job
+    moved = [{"key": f"j{i}", "seed": i, "where": "elsewhere"} for i in range(2)]
+    with pytest.raises(SweepError, match="different job"):
+        run_sweep(moved, tmp_path, FN, workers=1, resume=True, progress=False)
+    res = run_sweep(moved, tmp_path, FN, workers=1, resume=True, progress=False, same_except=("where",))
+    assert sorted(res.reused) == ["j0", "j1"] and not res.ran
+    with pytest.raises(SweepError, match="different job"):  # what differs still counts
+        run_sweep(changed, tmp_path, FN, workers=1, resume=True, progress=False, same_except=("where",))
     with pytest.raises(SweepError, match="unique"):
         run_sweep([{"key": "a"}, {"key": "a"}], tmp_path / "x", FN, progress=False)
     with pytest.raises(SweepError, match="module:function"):

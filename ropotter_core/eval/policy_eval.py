@@ -313,7 +313,8 @@ def evaluate(cfg: PolicyEvalConfig, clip=None, render_cfg=None) -> dict:
     jobs = plan_jobs(cfg, usable, seconds)
     sweep = run_sweep(jobs, cfg.out / "rollouts", "ropotter_core.eval.policy_eval:rollout_job", workers=cfg.workers,
                       threads_per_worker=ROLLOUT_THREADS,
-                      resume=cfg.resume, progress=cfg.progress, desc="eval policies", run_missing=cfg.run_missing)
+                      resume=cfg.resume, progress=cfg.progress, desc="eval policies", run_missing=cfg.run_missing,
+                      same_except=("checkpoint",))  # the sha256 says which model: a copied checkpoint reuses
     for k, msg in sweep.failed.items():
         problems.append(f"rollout {k} raised {msg}")
     if sweep.not_run:

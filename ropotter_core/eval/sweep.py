@@ -97,6 +97,10 @@ def _run_one(fn: str, job: dict, folder: str, threads: int) -> str:
     return job["key"]
 
 
+def _what(job: dict, same_except: tuple[str, ...]) -> dict:
+    return {k: v for k, v in job.items() if k not in same_except}
+
+
 def run_sweep(
     jobs: Iterable[dict],
     folder: str | os.PathLike,
@@ -107,9 +111,12 @@ def run_sweep(
     desc: str = "sweep",
     threads_per_worker: int | None = None,
     run_missing: bool = True,
+    same_except: tuple[str, ...] = (),
 ) -> SweepResult:
     """Run every job not already finished in ``folder``; ``workers`` processes (1: in this process).
-    ``run_missing=False`` only collects what is finished (a report while the sweep goes on elsewhere)."""
+    ``run_missing=False`` only collects what is finished (a report while the sweep goes on elsewhere).
+    ``same_except``: job keys that say where, not what (a checkpoint's path when its sha256 is in the
+    job): a stored result whose job differs only in them is reused."""
     from tqdm import tqdm
 
     jobs = list(jobs)
@@ -133,7 +140,7 @@ def run_sweep(
                 f"{folder} already holds results (e.g. {j['key']}.json): pass --resume to continue that run, "
                 "or choose another --out"
             )
-        if got[0] != json.loads(json.dumps(j, default=float)):
+        if _what(got[0], same_except) != _what(json.loads(json.dumps(j, default=float)), same_except):
             raise SweepError(f"{folder}/{j['key']}.json was made by a different job {got[0]} (now {j}); use another --out")
         done[j["key"]] = got[1]
     todo = [j for j in jobs if j["key"] not in done]
