@@ -179,6 +179,20 @@ def test_target_shares_carry_exact_intervals_and_say_which_are_undecided():
     assert tg["within_tol_at_300g_ci95"]["dp3_tall"][0] > 0.8 > tg["within_tol_at_300g_ci95"]["mesh_tall"][1]
 
 
+def test_beating_dp3_carries_a_p_value_over_the_rollouts():
+    from ropotter_core.eval.policy_eval import targets
+
+    def cell(m, bcds):
+        return {"method": m, "task": "wide", "mass_g": 250, "n": len(bcds), "bcd_mm": {"median": float(np.median(bcds))},
+                "rollouts": [{"bcd_median_mm": b} for b in bcds]}
+
+    clear = targets([cell("dp3", [4.0, 4.2, 4.4, 4.6, 4.8]), cell("mesh", [3.0, 3.1, 3.2, 3.3, 3.4])])
+    noise = targets([cell("dp3", [3.0, 4.0, 5.0, 6.0, 7.0]), cell("2d", [2.9, 4.1, 4.9, 6.1, 6.9])])
+    c, n = clear["vs_dp3_at_250_350g"]["mesh_wide_250g"], noise["vs_dp3_at_250_350g"]["2d_wide_250g"]
+    assert c["beats_dp3"] and c["p_lower_than_dp3"] < 0.01  # 5 of 5 below every DP3 rollout
+    assert n["beats_dp3"] and n["p_lower_than_dp3"] > 0.3  # a lower median, but seed noise
+
+
 def test_failures_are_classified_from_the_rollout():
     base = {"outer_diameter_mm": 90.0, "height_mm": 55.0, "initial_od_mm": 70.0, "initial_height_mm": 45.0,
             "chunks": 10, "safety_notes": {"step limited 5.0 -> 4.0 mm": 3}}

@@ -430,6 +430,21 @@ def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
     return lo, hi
 
 
+def lower_p(a: list[float], b: list[float]) -> float | None:
+    """One-sided Mann-Whitney U p-value that ``a`` tends lower than ``b``: whether a lower median at 10
+    rollouts a cell is more than seed noise (the medians 3.35 and 3.49 mm of two such cells may not be)."""
+    if len(a) < 2 or len(b) < 2:
+        return None
+    from scipy.stats import mannwhitneyu
+
+    return float(mannwhitneyu(a, b, alternative="less").pvalue)
+
+
+def _per_rollout_bcd(cell: dict) -> list[float]:
+    """One value per rollout (its median BCD to the demos): the pooled values are not independent."""
+    return [float(r["bcd_median_mm"]) for r in cell.get("rollouts") or [] if r.get("bcd_median_mm") is not None]
+
+
 def targets(cells: list[dict]) -> dict:
     """The issue's targets: >= 80 % within tol at 300 g for every method; 2D / Mesh vs DP3 at 250 / 350 g.
 
@@ -452,6 +467,7 @@ def targets(cells: list[dict]) -> dict:
         cmp[f"{c['method']}_{c['task']}_{c['mass_g']}g"] = {
             "bcd_median_mm": c["bcd_mm"]["median"], "dp3_bcd_median_mm": base["bcd_mm"]["median"],
             "beats_dp3": bool(c["bcd_mm"]["median"] < base["bcd_mm"]["median"]),
+            "p_lower_than_dp3": lower_p(_per_rollout_bcd(c), _per_rollout_bcd(base)),
         }
     return {
         "within_tol_at_300g": at300,

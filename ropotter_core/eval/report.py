@@ -187,7 +187,9 @@ def _share(key: str, v: float, tg: dict) -> str:
 
 
 def _vs(key: str, v: dict) -> str:
-    return f"{key}: {_fmt(v['bcd_median_mm'])} vs DP3 {_fmt(v['dp3_bcd_median_mm'])} mm"
+    p = v.get("p_lower_than_dp3")
+    return f"{key}: {_fmt(v['bcd_median_mm'])} vs DP3 {_fmt(v['dp3_bcd_median_mm'])} mm" + (
+        f", p = {p:.2g}" if p is not None else "")
 
 
 def _clip_line(res: dict) -> str:
@@ -228,7 +230,8 @@ def write_report(res: dict, out: Path, commands: list[str], mesh: dict | None, f
            f"{', '.join(tg.get('undecided_at_300g') or []) or 'none'}",
            f"- RoPotter-2D / -Mesh beat DP3 (lower median BCD) at 250 and 350 g: "
            f"**{_beat(tg)}** "
-           f"({'; '.join(_vs(k, v) for k, v in tg['vs_dp3_at_250_350g'].items()) or 'no data'})",
+           f"({'; '.join(_vs(k, v) for k, v in tg['vs_dp3_at_250_350g'].items()) or 'no data'}; "
+           "p: one-sided Mann-Whitney U on the rollouts' median BCD, lower than DP3's)",
            ""]
     if findings:
         md += ["### What we found", "", *[f"- {f}" for f in findings], ""]
