@@ -188,3 +188,38 @@ def test_hesitation_stops_the_finger_partway_along_moves_and_changes_nothing_els
     with pytest.raises(ValueError, match="hesitation"):
         plan_demos("tall", 2, 0.3, hesitation=-0.1)
     assert {s.hesitation for s in plan_demos("wide", 3, 0.3, hesitation=0.3)} == {0.3}
+
+
+def _first_pass_bottom(cfg: ExpertConfig, od: float, h: float) -> tuple[float, float]:
+    """(lowest z of the opening, lowest z of the first pass after it) for a bowl perceived od x h."""
+    ex = BowlExpert(cfg, seed=4)
+    p = np.array([x.pose.position for x in _drive(ex, lambda t: _bowl_cloud(od, h, t), 60.0)])
+    z, r = p[:, 2], np.hypot(p[:, 0], p[:, 1])
+    opened = np.flatnonzero((r > 0.01) & (z < h))[0]  # out along the floor
+    after = opened + np.flatnonzero(z[opened:] > h)[0]  # back up over the rim
+    return float(z[:after].min()), float(z[after:].min())
+
+
+def test_graded_depth_sizes_each_wide_inside_pass_from_the_missing_height():
+    """With ``graded_depth`` the first inside pass goes deeper the shorter the perceived bowl, smoothly,
+    from 12 mm below the rim (tall enough, narrow) to the floor (4 mm or more short); without it the pass
+    is either of the two, switching at 1.5 mm short. Only the wide expert takes the option."""
+    heights = [0.0600, 0.0586, 0.0578, 0.0570, 0.0555, 0.0540]  # perceived ~0.4-0.6 mm lower (a 99.5 % quantile)
+    graded, chosen = [], []
+    for h in heights:
+        zf, g = _first_pass_bottom(ExpertConfig(task="wide", mass_kg=0.3, max_passes=1, graded_depth=True), 0.094, h)
+        _, c = _first_pass_bottom(ExpertConfig(task="wide", mass_kg=0.3, max_passes=1), 0.094, h)
+        graded.append(g)
+        chosen.append(c)
+    g, c = np.array(graded), np.array(chosen)
+    tick = 0.0035  # a 25 Hz target sample can pass the turning point by up to one tick of travel
+    assert abs(heights[0] - g[0] - 0.012) < tick  # tall enough but narrow: over the top 12 mm
+    assert np.all(np.diff(g[:4]) < 0) and g[0] - g[3] > 0.012, g * 1e3  # deeper with every step short ...
+    assert np.all(np.abs(g[4:] - zf) < tick), g * 1e3  # ... down to the floor, where it stays
+    # the either-or: the top 12 mm until 1.5 mm short, then the floor
+    assert abs(heights[0] - c[0] - 0.012) < tick and np.all(np.abs(c[1:] - zf) < tick), c * 1e3
+    with pytest.raises(ValueError, match="graded_depth"):
+        ExpertConfig(task="tall", graded_depth=True)
+    with pytest.raises(ValueError, match="graded_depth"):
+        plan_demos("tall", 2, 0.3, graded_depth=True)
+    assert {s.graded_depth for s in plan_demos("wide", 3, 0.3, graded_depth=True)} == {True}

@@ -21,6 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--slips", type=float, default=0.0, metavar="P",
                    help="chance (0-1) that an inside pass goes 2-5 mm too far out, which the expert then draws "
                         "back in: demos of the way back from a too-wide wall (default 0)")
+    p.add_argument("--graded-depth", action="store_true",
+                   help="wide bowl: make each inside pass as deep as the missing height asks, from a 12 mm flare "
+                        "to the floor, instead of choosing one of the two (docs/demos.md)")
     p.add_argument("--no-frames", action="store_true", help="do not record raw camera frames")
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -35,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
     res = generate(args.out, args.task, args.n, args.mass / 1e3, args.mass_jitter / 1e3, workers=args.workers,
                    frames=not args.no_frames, force=args.force, seed=args.seed, progress=True,
                    rim_clearance=None if args.rim_clearance is None else args.rim_clearance / 1e3,
-                   hesitation=args.hesitation, slips=args.slips)
+                   hesitation=args.hesitation, slips=args.slips,
+                   graded_depth=args.graded_depth)
     if not args.json:
         for d in res["demos"]:
             od = "n/a" if d["od_mm"] is None else f"{d['od_mm']:.1f}"

@@ -49,6 +49,11 @@ _DEPTH_BASE = 0.35
 # RoPotter-2D policy trained on 4 mm demos tore 5 of 10 walls at 350 g (its crossing, learned at 300 g, cut
 # the taller wall), trained on 15 mm demos none of 30 at 250-350 g collapsed (4 mm: 6 of 30; docs/demos.md)
 _RIM_CLEARANCE = {"wide": 0.015, "tall": 0.015}
+# wide, ``ExpertConfig.graded_depth``: a pass over the top this deep (m) when the bowl is tall enough but
+# narrow, down to the floor once it is this much short of the height (m) -- a full inside pass lifts the
+# rim 2-4 mm (40 wide demos at 300 g, session 10) -- and linearly in between
+_FLARE_DEPTH = 0.012
+_FULL_PASS_GAP = 0.004
 # A hesitation (``ExpertConfig.hesitation``) stops the finger partway along a move for this long (s): shorter
 # than one revolution (1/3 s), so at most one fresh observation falls inside it and the next one sees the
 # finger slow mid-pass -- states a flawless expert never visits and a policy that slows reaches (below)
@@ -114,6 +119,14 @@ class ExpertConfig:
     # hovering over the rim; slips put walls pushed out further than the plan, and their correction, into
     # the demos (the idea of DART, Laskey et al. 2017). 0: none (and the same demos as before the option existed)
     slips: float = 0.0
+    # wide bowl: size each inside pass's depth from the height still missing, from a flare over the top
+    # 12 mm (tall enough) to the floor (a full pass's rise or more short), instead of choosing one of the
+    # two. Why: with the choice, the demos hold both a 12 mm flare and a full-depth pass from the same
+    # perceived bowl once it is ~1.5 mm short, and a policy re-sampling every revolution switches between
+    # them mid-pass (RoPotter-2D wide, session 10, seed 13: down to 36 mm, then a full pass 3 mm further
+    # out bit 6.5 mm off the floor corner and lifted the rim 58.5 -> 69.5 mm). Graded, the depth is one
+    # smooth function of what the policy sees. False: the choice (and the same demos as before the option)
+    graded_depth: bool = False
     settle_revs: float = 1.05  # an observation must start this many revolutions after a pass ended
     wheel_rate_hz: float = 3.0
     finger: FingerGeometry = field(default_factory=FingerGeometry)
@@ -133,6 +146,8 @@ class ExpertConfig:
             raise ValueError(f"hesitation must be a probability within 0..1, got {self.hesitation}")
         if not (np.isfinite(self.slips) and 0.0 <= self.slips <= 1.0):
             raise ValueError(f"slips must be a probability within 0..1, got {self.slips}")
+        if self.graded_depth and self.task != "wide":
+            raise ValueError("graded_depth is for the wide bowl: the tall expert always sizes its passes' depth")
 
 
 @dataclass(frozen=True)
@@ -354,12 +369,22 @@ class BowlExpert:
                 break
             zc = m.height + rho + cfg.clearance
             self.passes += 1
-            if d_h > -cfg.tol_h and d_od < -cfg.tol_od:
+            if cfg.graded_depth and (d_h < -cfg.tol_h or d_od < -cfg.tol_od):
+                frac = float(np.clip((-d_h - cfg.tol_h) / (_FULL_PASS_GAP - cfg.tol_h), 0.0, 1.0))
+                self.phases.append("inside" if frac >= 1.0 else "inside-top")
+                ri = min(ri + st.step * float(self.rng.uniform(0.8, 1.2)), R - w_min - rho)
+                r_pass = self._slip(ri)
+                top = m.height - _FLARE_DEPTH
+                yield _Move(r_pass, zc, st.speed)
+                yield _Pause(st.pause_s * 0.5)
+                yield _Move(r_pass, max(top - frac * (top - zf), zf), st.speed)
+                yield _Move(r_pass, zc, st.speed)
+            elif d_h > -cfg.tol_h and d_od < -cfg.tol_od:
                 # tall enough but narrow: flare the rim out from the inside, over its top part only
                 self.phases.append("flare")
                 ri = min(ri + st.step * float(self.rng.uniform(0.8, 1.2)), R - w_min - rho)
                 yield _Move(ri, zc, st.speed)
-                yield _Move(ri, m.height - 0.012, st.speed)
+                yield _Move(ri, m.height - _FLARE_DEPTH, st.speed)
                 yield _Move(ri, zc + 0.006, st.speed)
             elif d_h < -cfg.tol_h or d_od < -cfg.tol_od:
                 self.phases.append("inside")

@@ -33,10 +33,12 @@ class DemoSpec:
     rim_clearance: float | None = None  # the expert's clearance over the rim (m); None: the task's default
     hesitation: float = 0.0  # the expert's chance of stopping partway along a move (ExpertConfig.hesitation)
     slips: float = 0.0  # the expert's chance of an inside pass 2-5 mm too far out (ExpertConfig.slips)
+    graded_depth: bool = False  # wide: inside passes as deep as the missing height asks (ExpertConfig.graded_depth)
 
 
 def plan_demos(task: str, n: int, mass_kg: float, mass_jitter_kg: float = 0.0, seed: int = 0,
-               rim_clearance: float | None = None, hesitation: float = 0.0, slips: float = 0.0) -> list[DemoSpec]:
+               rim_clearance: float | None = None, hesitation: float = 0.0, slips: float = 0.0,
+               graded_depth: bool = False) -> list[DemoSpec]:
     """The demos to make; ValueError on a bad task, count, mass, clearance, hesitation or slip chance."""
     if task not in BOWL_GOALS:
         raise ValueError(f"task must be one of {sorted(BOWL_GOALS)}, got {task!r}")
@@ -47,20 +49,21 @@ def plan_demos(task: str, n: int, mass_kg: float, mass_jitter_kg: float = 0.0, s
     lo, hi = mass_kg - mass_jitter_kg, mass_kg + mass_jitter_kg
     if lo < 0.1 or hi > 0.6:
         raise ValueError(f"clay mass range {lo * 1e3:.0f}..{hi * 1e3:.0f} g is outside 100..600 g")
-    # refuses a bad clearance, hesitation or slip chance before any work
-    ExpertConfig(task=task, mass_kg=mass_kg, clearance=rim_clearance, hesitation=hesitation, slips=slips)
+    # refuses a bad clearance, hesitation, slip chance or option for the task before any work
+    ExpertConfig(task=task, mass_kg=mass_kg, clearance=rim_clearance, hesitation=hesitation, slips=slips,
+                 graded_depth=graded_depth)
     out = []
     for i in range(n):
         rng = np.random.default_rng([seed + i, 7])
         m = float(mass_kg + rng.uniform(-mass_jitter_kg, mass_jitter_kg)) if mass_jitter_kg > 0 else float(mass_kg)
-        out.append(DemoSpec(i, task, round(m, 6), seed + i, rim_clearance, hesitation, slips))
+        out.append(DemoSpec(i, task, round(m, 6), seed + i, rim_clearance, hesitation, slips, bool(graded_depth)))
     return out
 
 
 def run_demo(spec: DemoSpec, recorder: Recorder, kinematics: Any = None, max_seconds: float = 180.0) -> dict:
     """One expert bowl, recorded as one episode. Returns what happened (perceived and true, mm)."""
     cfg = ExpertConfig(task=spec.task, mass_kg=spec.mass_kg, clearance=spec.rim_clearance, hesitation=spec.hesitation,
-                       slips=spec.slips)
+                       slips=spec.slips, graded_depth=spec.graded_depth)
     expert = BowlExpert(cfg, seed=spec.seed)
     session = Session(SessionConfig(task=spec.task, mass_kg=spec.mass_kg, seed=spec.seed),
                       input_source=expert, recorder=recorder, kinematics=kinematics)
@@ -68,7 +71,7 @@ def run_demo(spec: DemoSpec, recorder: Recorder, kinematics: Any = None, max_sec
     recorder.start(spec.task, spec.mass_kg, seed=spec.seed, operator="scripted-expert", source="expert", goal=goal,
                    extra={"style": asdict(expert.style), "demo_index": spec.index,
                           "rim_clearance_m": expert.config.clearance, "hesitation": expert.config.hesitation,
-                          "slip_chance": expert.config.slips})
+                          "slip_chance": expert.config.slips, "graded_depth": expert.config.graded_depth})
     t0 = time.perf_counter()
     session.run(until=lambda _: expert.done, max_seconds=max_seconds)
     wall = time.perf_counter() - t0
@@ -129,9 +132,10 @@ def generate(
     rim_clearance: float | None = None,
     hesitation: float = 0.0,
     slips: float = 0.0,
+    graded_depth: bool = False,
 ) -> dict:
     """Make ``n`` demos into a new store at ``out`` (refused if it exists, unless ``force``)."""
-    specs = plan_demos(task, n, mass_kg, mass_jitter_kg, seed, rim_clearance, hesitation, slips)
+    specs = plan_demos(task, n, mass_kg, mass_jitter_kg, seed, rim_clearance, hesitation, slips, graded_depth)
     if not (isinstance(workers, int) and workers >= 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     out = Path(out)
