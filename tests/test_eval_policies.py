@@ -241,3 +241,26 @@ def test_mesh_table_from_a_saved_eval_mesh_json(tmp_path):
     f.write_text(json.dumps({"source": "cell"}))
     assert "no Table I rows" in mesh_table_from_json(f)["error"]
     assert "error" in mesh_table_from_json(tmp_path / "none.json")
+
+
+def test_seconds_can_be_given_per_task(setup, tmp_path):
+    """`--seconds tall=46.14` keeps the time the tall models were judged with when the tall demos are remade,
+    while the wide bowl takes 1.5 x its own longest demo; a bare number covers the tasks not named."""
+    from app.commands.eval import parse_seconds
+    from ropotter_core.eval.policy_eval import PolicyEvalConfig, task_seconds
+    from ropotter_core.policy.rollout import MAX_DEMO_FACTOR, demo_duration_s
+
+    assert parse_seconds(None) is None and parse_seconds(["30"]) == 30.0
+    assert parse_seconds(["tall=46.14"]) == {"tall": 46.14}
+    assert parse_seconds(["20", "tall=46.14"]) == {"wide": 20.0, "tall": 46.14}
+    demos = {"wide": load_demos(setup["store"], "wide")}
+    cfg = PolicyEvalConfig(out=tmp_path, checkpoints={}, seconds={"tall": 46.14})
+    got = task_seconds(cfg, demos)
+    longest = demo_duration_s(setup["store"], "wide")  # the synthetic store records none: 60 s
+    assert got == {"wide": pytest.approx(MAX_DEMO_FACTOR * longest if longest else 60.0), "tall": 46.14}
+    assert task_seconds(PolicyEvalConfig(out=tmp_path, checkpoints={}, seconds=12.0), demos) == {"wide": 12.0, "tall": 12.0}
+    for bad in ({"tal": 40.0}, {"tall": -1.0}, -3.0):
+        with pytest.raises(ValueError, match="seconds"):
+            PolicyEvalConfig(out=tmp_path, checkpoints={}, seconds=bad)
+    assert main(["eval", "policies", "--seconds", "tall=abc", "--out", str(tmp_path / "x")]) == 2
+    assert main(["eval", "policies", "--seconds", "wid=30", "--out", str(tmp_path / "x")]) == 2

@@ -53,9 +53,9 @@ def _add_policies(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tasks", default="wide,tall", help="comma-separated: wide, tall")
     p.add_argument("--masses", default="250,300,350", help="comma-separated clay masses, g")
     p.add_argument("--n", type=int, default=3, help="seeded rollouts per cell")
-    p.add_argument("--seconds", type=float, default=None,
-                   help="maximum cell time per rollout, s (default 1.5 x the task's longest demo); the policy's "
-                        "own finish ends a rollout earlier")
+    p.add_argument("--seconds", action="append", default=None, metavar="[TASK=]S",
+                   help="maximum cell time per rollout, s, for every task or, as TASK=S (repeatable), for one "
+                        "(default 1.5 x the task's longest demo); the policy's own finish ends a rollout earlier")
     p.add_argument("--latency-ms", type=float, default=30.0,
                    help="chunk delivery latency, ms (default 30: the inference budget, independent of the load)")
     p.add_argument("--measured-latency", action="store_true",
@@ -93,7 +93,9 @@ def _policies_command(args: argparse.Namespace, out) -> str:
         parts += ["--demos", d]
     if args.measured_latency:
         parts += ["--measured-latency"]
-    for flag in ("methods", "tasks", "masses", "n", "seconds", "latency_ms", "seed", "workers", "clip_weights",
+    for v in args.seconds or []:
+        parts += ["--seconds", v]
+    for flag in ("methods", "tasks", "masses", "n", "latency_ms", "seed", "workers", "clip_weights",
                  "clip_model", "mesh_table_json",
                  "clip_variant", "render_size", "render_spp", "mesh_table", "mesh_duration"):
         v = getattr(args, flag)
@@ -103,6 +105,28 @@ def _policies_command(args: argparse.Namespace, out) -> str:
             parts += [f"--{flag.replace('_', '-')}", str(v)]
     parts += ["--out", str(out), "--json"]
     return " ".join(shlex.quote(p) for p in parts)
+
+
+def parse_seconds(values: list[str] | None) -> float | dict[str, float] | None:
+    """``--seconds`` values: one S for every task, or TASK=S entries (a bare S then covers the rest)."""
+    if not values:
+        return None
+    every, per = None, {}
+    for v in values:
+        task, sep, num = v.rpartition("=")
+        try:
+            x = float(num)
+        except ValueError:
+            raise ValueError(f"--seconds must be S or TASK=S with S in seconds, got {v!r}") from None
+        if sep:
+            per[task.strip()] = x
+        else:
+            every = x
+    if not per:
+        return every
+    from ropotter_core.eval.policy_eval import TASKS
+
+    return {**({t: every for t in TASKS} if every is not None else {}), **per}  # an unknown task is refused later
 
 
 def _run_policies(args: argparse.Namespace) -> dict:
@@ -132,9 +156,10 @@ def _run_policies(args: argparse.Namespace) -> dict:
         if not (sep and path):
             raise ValueError(f"--demos must be TASK=PATH, got {spec!r}")
         demos[t.strip()] = path.strip()
+    seconds = parse_seconds(args.seconds)
     out = Path(args.out or f"reports/{datetime.date.today().isoformat()}")
     cfg = PolicyEvalConfig(out=out, checkpoints=ck, demos=demos, methods=methods, tasks=tasks, masses_kg=masses,
-                           n=args.n, seconds=args.seconds, seed=args.seed, workers=args.workers, resume=args.resume,
+                           n=args.n, seconds=seconds, seed=args.seed, workers=args.workers, resume=args.resume,
                            latency_ms=None if args.measured_latency else args.latency_ms,
                            run_missing=not args.report_only,
                            progress=not args.no_progress)

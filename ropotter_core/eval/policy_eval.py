@@ -51,7 +51,9 @@ class PolicyEvalConfig:
     tasks: tuple[str, ...] = tuple(TASKS)
     masses_kg: tuple[float, ...] = (0.25, 0.30, 0.35)
     n: int = 3
-    seconds: float | None = None  # maximum cell time per rollout; None: 1.5 x the task's longest demo
+    # maximum cell time per rollout: one for every task, or per task ({"tall": 46.14}: the time a model was
+    # judged with before its demos were remade); a task not given: 1.5 x its longest demo
+    seconds: float | dict[str, float] | None = None
     latency_ms: float | None = 30.0  # chunk delivery latency (the inference budget); None: measured
     seed: int = 0
     workers: int = 2
@@ -71,8 +73,12 @@ class PolicyEvalConfig:
             raise ValueError(f"masses must be within 50..1000 g, got {[m * 1e3 for m in self.masses_kg]}")
         if not (isinstance(self.n, int) and self.n >= 1):
             raise ValueError(f"n (rollouts per cell) must be a positive integer, got {self.n!r}")
-        if self.seconds is not None and not (np.isfinite(self.seconds) and self.seconds > 0):
-            raise ValueError(f"seconds must be positive, got {self.seconds}")
+        given = self.seconds.items() if isinstance(self.seconds, dict) else [("", self.seconds)]
+        for t, v in given:
+            if t and t not in TASKS:
+                raise ValueError(f"seconds given for unknown task {t!r}; tasks are {list(TASKS)}")
+            if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"seconds{f' for {t}' if t else ''} must be positive, got {v}")
         if self.latency_ms is not None and not (np.isfinite(self.latency_ms) and self.latency_ms >= 0):
             raise ValueError(f"latency_ms must be None or >= 0, got {self.latency_ms}")
         if not (isinstance(self.workers, int) and self.workers >= 1):
@@ -196,14 +202,19 @@ def _rollout(job: dict) -> dict:
 
 
 def task_seconds(cfg: PolicyEvalConfig, demos: dict[str, DemoSet]) -> dict[str, float]:
-    """Maximum cell time per task: ``cfg.seconds``, else 1.5 x the longest demonstration trained on."""
+    """Maximum cell time per task: ``cfg.seconds`` (for that task), else 1.5 x the longest demonstration."""
     from ropotter_core.policy.rollout import MAX_DEMO_FACTOR, demo_duration_s
 
     out = {}
     for t in cfg.tasks:
-        longest = demo_duration_s(demos[t].path, t) if (cfg.seconds is None and t in demos) else None
-        out[t] = float(cfg.seconds if cfg.seconds is not None else (MAX_DEMO_FACTOR * longest if longest else 60.0))
+        given = _given_seconds(cfg, t)
+        longest = demo_duration_s(demos[t].path, t) if (given is None and t in demos) else None
+        out[t] = float(given if given is not None else (MAX_DEMO_FACTOR * longest if longest else 60.0))
     return out
+
+
+def _given_seconds(cfg: PolicyEvalConfig, task: str) -> float | None:
+    return cfg.seconds.get(task) if isinstance(cfg.seconds, dict) else cfg.seconds
 
 
 def plan_jobs(cfg: PolicyEvalConfig, usable: dict[tuple[str, str], dict],
@@ -217,7 +228,7 @@ def plan_jobs(cfg: PolicyEvalConfig, usable: dict[tuple[str, str], dict],
                 jobs.append({
                     "key": job_key(method, task, f"{round(m * 1e3)}g", f"s{seed}"),
                     "method": method, "task": task, "mass_kg": float(m), "seed": seed,
-                    "seconds": float(seconds.get(task, cfg.seconds or 60.0)), "latency_ms": cfg.latency_ms,
+                    "seconds": float(seconds.get(task, _given_seconds(cfg, task) or 60.0)), "latency_ms": cfg.latency_ms,
                     "checkpoint": ck["path"], "checkpoint_sha256": ck["sha256"],
                 })
     return jobs
