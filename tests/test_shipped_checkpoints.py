@@ -13,8 +13,9 @@ from ropotter_core.policy.rollout import RolloutConfig, run_rollout
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 CKPTS = Path(__file__).resolve().parents[1] / "checkpoints"
-# continued from 3,000 to 6,000 steps in session 9 (checkpoints/README.md): the tall three and 2d_wide
-STEPS = {"dp3_wide": 3000, "mesh_wide": 3000, "2d_wide": 6000, "dp3_tall": 6000, "2d_tall": 6000, "mesh_tall": 6000}
+# the tall three were continued from 3,000 to 6,000 steps in session 9; the wide three were trained 3,000 in one
+# run on the graded-depth demos in session 10 (checkpoints/README.md)
+STEPS = {"dp3_wide": 3000, "mesh_wide": 3000, "2d_wide": 3000, "dp3_tall": 6000, "2d_tall": 6000, "mesh_tall": 6000}
 SHIPPED = [(m, t) for t in ("wide", "tall") for m in ("dp3", "2d", "mesh")]
 
 
@@ -28,6 +29,8 @@ def test_shipped_policy_loads_and_approaches_the_clay(method, task):
     assert ck["step"] == STEPS[f"{method}_{task}"]
     if ck["step"] == 6000:  # continued with --resume, so its train line is both runs
         assert ck["runs"] == [3000, 6000] and " && " in info["train_command"]
+    else:  # one run, which recorded itself
+        assert ck["runs"] == [3000] and " && " not in info["train_command"]
     rep = run_rollout(
         DiffusionPolicy.from_checkpoint(path, seed=0),
         RolloutConfig(task=task, mass_kg=0.3, seconds=1.6),
