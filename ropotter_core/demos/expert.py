@@ -369,30 +369,25 @@ class BowlExpert:
                 break
             zc = m.height + rho + cfg.clearance
             self.passes += 1
-            if cfg.graded_depth and (d_h < -cfg.tol_h or d_od < -cfg.tol_od):
-                frac = float(np.clip((-d_h - cfg.tol_h) / (_FULL_PASS_GAP - cfg.tol_h), 0.0, 1.0))
-                self.phases.append("inside" if frac >= 1.0 else "inside-top")
-                ri = min(ri + st.step * float(self.rng.uniform(0.8, 1.2)), R - w_min - rho)
-                r_pass = self._slip(ri)
-                top = m.height - _FLARE_DEPTH
-                yield _Move(r_pass, zc, st.speed)
-                yield _Pause(st.pause_s * 0.5)
-                yield _Move(r_pass, max(top - frac * (top - zf), zf), st.speed)
-                yield _Move(r_pass, zc, st.speed)
-            elif d_h > -cfg.tol_h and d_od < -cfg.tol_od:
+            short = d_h < -cfg.tol_h or d_od < -cfg.tol_od
+            if not cfg.graded_depth and d_h > -cfg.tol_h and d_od < -cfg.tol_od:
                 # tall enough but narrow: flare the rim out from the inside, over its top part only
                 self.phases.append("flare")
                 ri = min(ri + st.step * float(self.rng.uniform(0.8, 1.2)), R - w_min - rho)
                 yield _Move(ri, zc, st.speed)
                 yield _Move(ri, m.height - _FLARE_DEPTH, st.speed)
                 yield _Move(ri, zc + 0.006, st.speed)
-            elif d_h < -cfg.tol_h or d_od < -cfg.tol_od:
-                self.phases.append("inside")
+            elif short:
+                # graded: from the flare's depth (tall enough) to the floor (_FULL_PASS_GAP or more short)
+                frac = 1.0 if not cfg.graded_depth else float(
+                    np.clip((-d_h - cfg.tol_h) / (_FULL_PASS_GAP - cfg.tol_h), 0.0, 1.0))
+                self.phases.append("inside" if frac >= 1.0 else "inside-top")
                 ri = min(ri + st.step * float(self.rng.uniform(0.8, 1.2)), R - w_min - rho)
                 r_pass = self._slip(ri)
+                top = m.height - _FLARE_DEPTH
                 yield _Move(r_pass, zc, st.speed)
                 yield _Pause(st.pause_s * 0.5)
-                yield _Move(r_pass, zf, st.speed)
+                yield _Move(r_pass, zf if frac >= 1.0 else max(top - frac * (top - zf), zf), st.speed)
                 yield _Move(r_pass, zc, st.speed)
             if m.outer_diameter / 2 > R + cfg.tol_od:
                 self.phases.append("outside")
